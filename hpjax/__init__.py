@@ -1,0 +1,12 @@
+"""hpjax: differentiable rendering and sub-pixel phase measurement of HP-code fiducial markers."""
+
+from importlib.metadata import PackageNotFoundError, version
+
+from ._pose import Pose as Pose
+from ._pose import wrap_angle as wrap_angle
+from .layout import HPCode as HPCode
+
+try:
+    __version__ = version("hpjax")
+except PackageNotFoundError:  # running from a source tree
+    __version__ = "0.0.0+local"

@@ -1,0 +1,59 @@
+"""The pose of a code in an image: position of its centre (px) and angle (rad)."""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Float
+
+
+def wrap_angle(theta: ArrayLike) -> Array:
+    """Wrap an angle (rad) to (−π, π]."""
+    theta = jnp.asarray(theta)
+    return jnp.pi - jnp.mod(jnp.pi - theta, 2 * jnp.pi)
+
+
+class Pose(eqx.Module):
+    """Image pose of an HP code (DESIGN §2).
+
+    Attributes
+    ----------
+    x, y : image position (px) of the code origin, the centre of the central dot; x is the
+        column coordinate, y the row coordinate, an integer index being a pixel centre.
+    theta : angle (rad) of the code's +u axis from image +x toward image +y (clockwise on
+        screen).
+
+    Fields may be arrays of the same shape: a batch of poses, batch axis first.
+    """
+
+    x: Float[ArrayLike, "*batch"]
+    y: Float[ArrayLike, "*batch"]
+    theta: Float[ArrayLike, "*batch"]
+
+    def as_array(self) -> Float[Array, "*batch 3"]:
+        """Stack as ``[..., (x, y, theta)]``."""
+        return jnp.stack(
+            [jnp.asarray(self.x), jnp.asarray(self.y), jnp.asarray(self.theta)], axis=-1
+        )
+
+    @classmethod
+    def from_array(cls, a: Float[ArrayLike, "*batch 3"]) -> Pose:
+        a = jnp.asarray(a)
+        return cls(a[..., 0], a[..., 1], a[..., 2])
+
+    def to_image(self, u: ArrayLike, v: ArrayLike, pixel_size: ArrayLike) -> tuple[Array, Array]:
+        """Image coordinates (px) of code-frame points (u, v) (physical units).
+
+        ``[x, y] + R(θ)·[u, v] / s`` with s the pixel size (physical units per px).
+        """
+        c, s_ = jnp.cos(self.theta), jnp.sin(self.theta)
+        u = jnp.asarray(u) / pixel_size
+        v = jnp.asarray(v) / pixel_size
+        return self.x + c * u - s_ * v, self.y + s_ * u + c * v
+
+    def to_code(self, px: ArrayLike, py: ArrayLike, pixel_size: ArrayLike) -> tuple[Array, Array]:
+        """Code-frame coordinates (physical units) of image points (px)."""
+        c, s_ = jnp.cos(self.theta), jnp.sin(self.theta)
+        dx = jnp.asarray(px) - self.x
+        dy = jnp.asarray(py) - self.y
+        return (c * dx + s_ * dy) * pixel_size, (-s_ * dx + c * dy) * pixel_size

@@ -1,0 +1,35 @@
+"""Strict test configuration (DESIGN §6).
+
+x64 on, implicit rank promotion is an error, four CPU devices so sharding code is exercised, and
+jaxtyping shape annotations checked at run time (typeguard) for every hpjax module.
+"""
+
+import os
+
+os.environ.setdefault("XLA_FLAGS", "")
+os.environ.setdefault("MPLBACKEND", "Agg")
+
+import jax  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_numpy_rank_promotion", "raise")
+jax.config.update("jax_num_cpu_devices", 4)
+
+from jaxtyping import install_import_hook  # noqa: E402
+
+with install_import_hook("hpjax", "typeguard.typechecked"):
+    import hpjax  # noqa: E402, F401
+
+from pathlib import Path  # noqa: E402
+
+import pytest  # noqa: E402
+
+DATA_DIR = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+
+
+@pytest.fixture(scope="session")
+def data_dir() -> Path:
+    """../shared/data (real microscope images); tests using it skip when it is absent."""
+    if not DATA_DIR.is_dir():
+        pytest.skip(f"real-image folder {DATA_DIR} is absent")
+    return DATA_DIR
