@@ -4,7 +4,10 @@ from importlib.metadata import PackageNotFoundError, version
 
 from ._pose import Pose as Pose
 from ._pose import wrap_angle as wrap_angle
+from .estimate._marker import Marker as Marker
 from .layout import HPCode as HPCode
+from .render import Camera as Camera
+from .render import render as render
 
 try:
     __version__ = version("hpjax")

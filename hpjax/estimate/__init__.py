@@ -1,0 +1,1 @@
+"""Fine phase estimation, coarse detection, ID decoding, baselines and refinement."""

@@ -1,0 +1,7 @@
+"""Differentiable image formation of HP codes (DESIGN §4)."""
+
+from ._camera import Camera as Camera
+from ._optics import gauss_legendre as gauss_legendre
+from ._render import render as render
+from ._sensor import expose as expose
+from ._sensor import straight_through_round as straight_through_round
