@@ -1,7 +1,7 @@
 """Strict test configuration (DESIGN §6).
 
 x64 on, implicit rank promotion is an error, four CPU devices so sharding code is exercised, and
-jaxtyping shape annotations checked at run time (typeguard) for every hpjax module.
+jaxtyping shape annotations checked at run time (beartype) for every hpjax module.
 """
 
 import os
@@ -17,7 +17,7 @@ jax.config.update("jax_num_cpu_devices", 4)
 
 from jaxtyping import install_import_hook  # noqa: E402
 
-with install_import_hook("hpjax", "typeguard.typechecked"):
+with install_import_hook("hpjax", "beartype.beartype"):
     import hpjax  # noqa: E402, F401
 
 from pathlib import Path  # noqa: E402

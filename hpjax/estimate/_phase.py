@@ -1,0 +1,344 @@
+"""The fine phase estimator: pose of an HP code from the phases of its dot lattice.
+
+André et al., "Robust phase-based decoding for absolute (X, Y, Θ) positioning by vision",
+IEEE T-ASE 2022 (and IJCV 2022): the dot lattice gives spectral peaks at its two fundamental
+frequencies k_u, k_v; a Gaussian band-pass around each, an inverse FFT and a least-squares plane
+fit of the unwrapped phase give the lattice's sub-pixel position and angle. This implementation
+also uses the two diagonal peaks k_u ± k_v, refines each peak frequency from its phase plane and
+re-centres the band-pass on it (a band-pass centred exactly on the peak leaves the phase of a
+real local amplitude undistorted), weights the fit by the field power, and restricts it to a
+mask of the periodic area that is point-symmetric about the code centre, placed in a second pass
+from the first pass's pose (phase distortions of a symmetric scene are odd and cancel).
+
+Everything here is pure, static-shaped JAX: ``estimate`` is jit-compiled, vmapped over a batch
+and differentiable with respect to the snapshot pixels.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Float, Int
+
+from .._pose import Pose, wrap_angle
+from ..layout import FINDER_SIZE
+
+# status codes of an estimate (per batch element)
+OK = 0
+WEAK_PEAK = 1
+BAD_FIT = 2
+NON_FINITE = 3
+PERIOD_RANGE = 4
+STATUS_NAMES = {
+    OK: "ok",
+    WEAK_PEAK: "weak-signal",
+    BAD_FIT: "fit-residual",
+    NON_FINITE: "non-finite",
+    PERIOD_RANGE: "period-range",
+}
+
+# lattice components used: k = m·k_u + n·k_v
+_COMPONENTS = ((1, 0), (0, 1), (1, 1), (1, -1))
+
+
+class EstimatorConfig(eqx.Module):
+    """Static options of the fine estimator.
+
+    Attributes
+    ----------
+    bandwidth : σ of the Gaussian band-pass, as a fraction of the fundamental frequency |k|.
+    diagonals : also use the diagonal peaks k_u ± k_v (≈ 1.2× instead of 1.4× the CRLB).
+    iterations : band-pass re-centring iterations per pass.
+    passes : 1 = mask placed from the rough pose only; 2 = a second pass with the mask placed
+        from the first pass's pose (removes the residual bias).
+    border_margin : modules excluded along the code border (the ID row and its mirror).
+    corner_margin : modules excluded around the 8×8 finder corners (all four, for symmetry).
+    taper : width (modules) of the mask's soft edges.
+    min_peak : smallest accepted fraction of the snapshot's AC energy in the fundamental band.
+    max_residual : largest accepted weighted rms phase residual of a plane fit (rad).
+    """
+
+    bandwidth: float = eqx.field(static=True, default=0.3)
+    diagonals: bool = eqx.field(static=True, default=True)
+    iterations: int = eqx.field(static=True, default=2)
+    passes: int = eqx.field(static=True, default=2)
+    border_margin: float = eqx.field(static=True, default=2.0)
+    corner_margin: float = eqx.field(static=True, default=2.0)
+    taper: float = eqx.field(static=True, default=1.0)
+    min_peak: float = eqx.field(static=True, default=1e-3)
+    max_residual: float = eqx.field(static=True, default=0.5)
+
+
+class PhaseEstimate(eqx.Module):
+    """Result of :func:`estimate` (batched like its input).
+
+    Attributes
+    ----------
+    pose : pose of the code centre in snapshot pixel coordinates (px, rad).
+    pixel_period : lattice period (px), mean of both directions.
+    period_u, period_v : period (px) along each lattice direction.
+    theta_u, theta_v : angle (rad) of each direction (θ_v measured from +v, so both ≈ θ).
+    non_orthogonality : angle(k_v) − angle(k_u) − π/2 (rad).
+    peak_power : fraction of the snapshot's AC spectral energy in the fundamental bands.
+    residual_rms : largest weighted rms phase residual of the plane fits (rad).
+    status : 0 when ok, else a code of ``STATUS_NAMES``.
+    """
+
+    pose: Pose
+    pixel_period: Float[Array, "*batch"]
+    period_u: Float[Array, "*batch"]
+    period_v: Float[Array, "*batch"]
+    theta_u: Float[Array, "*batch"]
+    theta_v: Float[Array, "*batch"]
+    non_orthogonality: Float[Array, "*batch"]
+    peak_power: Float[Array, "*batch"]
+    residual_rms: Float[Array, "*batch"]
+    status: Int[Array, "*batch"]
+
+
+def _smooth_step(t):
+    """0 for t ≤ −½, 1 for t ≥ ½, C¹-smooth in between."""
+    t = jnp.clip(t + 0.5, 0.0, 1.0)
+    return t * t * (3 - 2 * t)
+
+
+def periodic_area_weight(u, v, n_modules: int, config: EstimatorConfig):
+    """Soft mask (0…1) of the periodic area at code-frame points (u, v) in module units.
+
+    Point-symmetric about the code centre: the code square less a border, less all four 8×8
+    corner squares (three finders with their separators, and the mirror of the corner finder).
+    """
+    half = n_modules / 2
+    tw = config.taper
+    inner = half - config.border_margin - tw / 2
+    body = _smooth_step((inner - jnp.abs(u)) / tw) * _smooth_step((inner - jnp.abs(v)) / tw)
+    corner_edge = half - (FINDER_SIZE + 1) - config.corner_margin - tw / 2
+    cu = _smooth_step((jnp.abs(u) - corner_edge) / tw)
+    cv = _smooth_step((jnp.abs(v) - corner_edge) / tw)
+    return body * (1 - cu * cv)
+
+
+def _disc_weight(x, y, cx, cy, radius, width):
+    r = jnp.sqrt((x - cx) ** 2 + (y - cy) ** 2)
+    return _smooth_step((radius - r) / width)
+
+
+def _peak_search(power, fx, fy, k_expected, radius):
+    """Sub-bin location of the largest spectral peak within ``radius`` of ``k_expected``."""
+    s = power.shape[0]
+    d2 = (fx - k_expected[0]) ** 2 + (fy - k_expected[1]) ** 2
+    masked = jnp.where(d2 <= radius**2, power, -1.0)
+    idx = jnp.argmax(masked)
+    iy, ix = idx // s, idx % s
+    logp = jnp.log(power + jnp.finfo(power.dtype).tiny)
+
+    def offset(l_m, l_0, l_p):  # Gaussian (log-parabola) interpolation, bins
+        den = l_m - 2 * l_0 + l_p
+        return jnp.where(den < 0, jnp.clip(0.5 * (l_m - l_p) / den, -0.5, 0.5), 0.0)
+
+    ox = offset(logp[iy, (ix - 1) % s], logp[iy, ix], logp[iy, (ix + 1) % s])
+    oy = offset(logp[(iy - 1) % s, ix], logp[iy, ix], logp[(iy + 1) % s, ix])
+    step = 2 * jnp.pi / s
+    return jnp.stack([fx[iy, ix] + ox * step, fy[iy, ix] + oy * step])
+
+
+def _plane_fit(field, k, xs, ys, weight_mask):
+    """Weighted plane fit of the demodulated phase of ``field`` around frequency ``k``.
+
+    Returns the refined frequency (rad/px), the phase offset γ with φ(p) = k·p + γ, the sum of
+    weights and the weighted rms residual (rad).
+    """
+    demod = field * jnp.exp(-1j * (k[0] * xs + k[1] * ys))
+    w = weight_mask * jnp.abs(demod) ** 2
+    sw = jnp.sum(w)
+    ref = jnp.sum(w * demod)
+    ref = ref / (jnp.abs(ref) + jnp.finfo(xs.dtype).tiny)
+    psi = jnp.angle(demod * jnp.conj(ref))
+    # centred, scaled coordinates (float32 needs them)
+    scale = xs.shape[0]
+    xm = jnp.sum(w * xs) / sw
+    ym = jnp.sum(w * ys) / sw
+    xc, yc = (xs - xm) / scale, (ys - ym) / scale
+    a = jnp.stack(
+        [
+            jnp.stack([jnp.sum(w * xc * xc), jnp.sum(w * xc * yc), jnp.sum(w * xc)]),
+            jnp.stack([jnp.sum(w * xc * yc), jnp.sum(w * yc * yc), jnp.sum(w * yc)]),
+            jnp.stack([jnp.sum(w * xc), jnp.sum(w * yc), sw]),
+        ]
+    )
+    b = jnp.stack([jnp.sum(w * xc * psi), jnp.sum(w * yc * psi), jnp.sum(w * psi)])
+    coef = jnp.linalg.solve(a, b)
+    beta = coef[:2] / scale
+    resid = psi - (coef[0] * xc + coef[1] * yc + coef[2])
+    rms = jnp.sqrt(jnp.sum(w * resid**2) / sw)
+    k_new = k + beta
+    # φ(p) = k·p + angle(ref) + c2 + β·(p − p̄) = k_new·p + γ
+    gamma = jnp.angle(ref) + coef[2] - beta[0] * xm - beta[1] * ym
+    return k_new, gamma, sw, rms
+
+
+def _estimate_one(snapshot, rough, pixel_period, sign, n_modules: int, config: EstimatorConfig):
+    dtype = snapshot.dtype
+    s = snapshot.shape[0]
+    cdtype = jnp.result_type(dtype, jnp.complex64)
+    xs = jnp.broadcast_to(jnp.arange(s, dtype=dtype)[None, :], (s, s))
+    ys = jnp.broadcast_to(jnp.arange(s, dtype=dtype)[:, None], (s, s))
+    freqs = jnp.asarray(2 * np.pi * np.fft.fftfreq(s), dtype)
+    fx = jnp.broadcast_to(freqs[None, :], (s, s))
+    fy = jnp.broadcast_to(freqs[:, None], (s, s))
+
+    hann = jnp.sin(jnp.pi * (jnp.arange(s, dtype=dtype) + 0.5) / s) ** 2
+    window = hann[:, None] * hann[None, :]
+    centred = snapshot - jnp.mean(snapshot)
+    spectrum = jnp.fft.fft2((centred * window).astype(cdtype))
+    power = jnp.abs(spectrum) ** 2
+
+    # fundamental peaks near the rough lattice
+    k0 = 2 * jnp.pi / pixel_period
+    c0, s0 = jnp.cos(rough.theta), jnp.sin(rough.theta)
+    ku = _peak_search(power, fx, fy, k0 * jnp.stack([c0, s0]), 0.25 * k0)
+    kv = _peak_search(power, fx, fy, k0 * jnp.stack([-s0, c0]), 0.25 * k0)
+    comps = _COMPONENTS if config.diagonals else _COMPONENTS[:2]
+    ks = [m * ku + n * kv for m, n in comps]
+    sigma_f = config.bandwidth * 0.5 * (jnp.linalg.norm(ku) + jnp.linalg.norm(kv))
+    phase_pol = jnp.where(sign > 0, 0.0, jnp.pi).astype(dtype)
+    disc_radius = s / 2 - 3.0
+
+    def fields_at(k):
+        g = jnp.exp(-((fx - k[0]) ** 2 + (fy - k[1]) ** 2) / (2 * sigma_f**2))
+        return jnp.fft.ifft2(spectrum * g)
+
+    def mask_for(cx, cy, theta, period):
+        m_px = period / 2
+        c, sn = jnp.cos(theta), jnp.sin(theta)
+        u = (c * (xs - cx) + sn * (ys - cy)) / m_px
+        v = (-sn * (xs - cx) + c * (ys - cy)) / m_px
+        return periodic_area_weight(u, v, n_modules, config) * _disc_weight(
+            xs, ys, cx, cy, disc_radius - m_px, m_px
+        )
+
+    def solve_pose(ks, gammas, weights, cx, cy):
+        kmat = jnp.stack(ks)  # (P, 2)
+        rhs0 = phase_pol - jnp.stack(gammas)
+        # resolve 2kπ with the fundamentals first, then the diagonals with that centre
+        cr = jnp.stack([cx, cy])
+        n_f = jnp.round((kmat[:2] @ cr - rhs0[:2]) / (2 * jnp.pi))
+        c_f = jnp.linalg.solve(kmat[:2], rhs0[:2] + 2 * jnp.pi * n_f)
+        n_all = jnp.round((kmat @ c_f - rhs0) / (2 * jnp.pi))
+        rhs = rhs0 + 2 * jnp.pi * n_all
+        w = jnp.stack(weights)
+        w = w / jnp.sum(w)
+        normal = (kmat * w[:, None]).T @ kmat
+        centre = jnp.linalg.solve(normal, (kmat * w[:, None]).T @ rhs)
+        # lattice basis (k_u, k_v) from all observed components, weighted
+        coeff = jnp.asarray(comps, dtype)  # (P, 2): k_i = m k_u + n k_v
+        basis = jnp.linalg.solve((coeff * w[:, None]).T @ coeff, (coeff * w[:, None]).T @ kmat)
+        return centre, basis[0], basis[1]
+
+    cx, cy, theta, period = rough.x, rough.y, rough.theta, pixel_period
+    residual = jnp.zeros((), dtype)
+    for _ in range(config.passes):
+        weight_mask = mask_for(cx, cy, theta, period)
+        for _ in range(config.iterations):
+            fits = [_plane_fit(fields_at(k), k, xs, ys, weight_mask) for k in ks]
+            ks = [f[0] for f in fits]
+        gammas = [f[1] for f in fits]
+        weights = [f[2] for f in fits]
+        residual = jnp.max(jnp.stack([f[3] for f in fits]))
+        centre, ku, kv = solve_pose(ks, gammas, weights, cx, cy)
+        cx, cy = centre[0], centre[1]
+        theta = jnp.arctan2(ku[1] - kv[0], ku[0] + kv[1])
+        period = 4 * jnp.pi / (jnp.linalg.norm(ku) + jnp.linalg.norm(kv))
+
+    theta_u = jnp.arctan2(ku[1], ku[0])
+    theta_v = wrap_angle(jnp.arctan2(kv[1], kv[0]) - jnp.pi / 2)
+    non_orth = wrap_angle(jnp.arctan2(kv[1], kv[0]) - theta_u - jnp.pi / 2)
+    band = jnp.exp(-((fx - ku[0]) ** 2 + (fy - ku[1]) ** 2) / (2 * sigma_f**2)) + jnp.exp(
+        -((fx - kv[0]) ** 2 + (fy - kv[1]) ** 2) / (2 * sigma_f**2)
+    )
+    # both half-planes hold the peaks (real image): count the band and its mirror
+    peak_power = 2 * jnp.sum(power * band) / (jnp.sum(power) + jnp.finfo(dtype).tiny)
+    theta = wrap_angle(theta)
+    values = jnp.stack([cx, cy, theta, period, residual])
+    status = jnp.where(
+        ~jnp.all(jnp.isfinite(values)),
+        NON_FINITE,
+        jnp.where(
+            (period < 3.0) | (period > s / 3),
+            PERIOD_RANGE,
+            jnp.where(
+                peak_power < config.min_peak,
+                WEAK_PEAK,
+                jnp.where(residual > config.max_residual, BAD_FIT, OK),
+            ),
+        ),
+    ).astype(jnp.int32)
+    return PhaseEstimate(
+        pose=Pose(cx, cy, theta),
+        pixel_period=period,
+        period_u=2 * jnp.pi / jnp.linalg.norm(ku),
+        period_v=2 * jnp.pi / jnp.linalg.norm(kv),
+        theta_u=theta_u,
+        theta_v=theta_v,
+        non_orthogonality=non_orth,
+        peak_power=peak_power,
+        residual_rms=residual,
+        status=status,
+    )
+
+
+@eqx.filter_jit
+def _estimate_batch(snapshots, rough, pixel_period, sign, n_modules, config):
+    fn = lambda im, r, p, sg: _estimate_one(im, r, p, sg, n_modules, config)
+    return jax.vmap(fn)(snapshots, rough, pixel_period, sign)
+
+
+def estimate(
+    snapshots: Float[ArrayLike, "*batch S S"],
+    rough: Pose,
+    pixel_period: Float[ArrayLike, "*batch"],
+    *,
+    n_modules: int = 33,
+    polarity: str | Float[ArrayLike, "*batch"] = "bright",
+    config: EstimatorConfig | None = None,
+) -> PhaseEstimate:
+    """Fine pose of HP codes from square snapshots and rough poses (jit-compiled, batched).
+
+    Parameters
+    ----------
+    snapshots : (S, S) or (B, S, S) images (DN), float32 or float64, S static.
+    rough : rough pose of each code in snapshot pixel coordinates (px, rad); its centre must be
+        within about a quarter period, its angle within about 10°.
+    pixel_period : rough lattice period (px), within about 20 %; 4 px … S/4 px.
+    n_modules : N (static).
+    polarity : "bright", "dark", or a per-element sign (+1 bright, −1 dark).
+    config : static :class:`EstimatorConfig`.
+
+    Returns
+    -------
+    :class:`PhaseEstimate` with a per-element ``status``; one bad element never raises.
+    """
+    config = EstimatorConfig() if config is None else config
+    snapshots = jnp.asarray(snapshots)
+    if not jnp.issubdtype(snapshots.dtype, jnp.floating):
+        snapshots = snapshots.astype(jnp.result_type(float))
+    if snapshots.ndim not in (2, 3) or snapshots.shape[-1] != snapshots.shape[-2]:
+        raise ValueError(f"snapshots must be (S, S) or (B, S, S), got shape {snapshots.shape}")
+    single = snapshots.ndim == 2
+    batch = snapshots[None] if single else snapshots
+    b = batch.shape[0]
+    dtype = batch.dtype
+
+    def field(v):
+        return jnp.broadcast_to(jnp.asarray(v, dtype), (b,))
+
+    rough_b = Pose(field(rough.x), field(rough.y), field(rough.theta))
+    if isinstance(polarity, str):
+        if polarity not in ("bright", "dark"):
+            raise ValueError(f"polarity must be 'bright' or 'dark', got {polarity!r}")
+        polarity = 1.0 if polarity == "bright" else -1.0
+    out = _estimate_batch(batch, rough_b, field(pixel_period), field(polarity), int(n_modules),
+                          config)
+    return jax.tree_util.tree_map(lambda a: a[0], out) if single else out
