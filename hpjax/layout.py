@@ -1,6 +1,8 @@
 """The HP-code module grid (DESIGN §1): finders, dots, ID bits, and code-frame geometry.
 
-An HP code is an N×N grid of square modules, N = 4k+1 ≥ 17. One period λ is two modules. Dots
+An HP code is an N×N grid of square modules, N odd ≥ 17 (the published codes are 4k+1, e.g. 33
+and 37; fabricated N = 39 codes exist too, whose central module is a gap, not a dot). One period
+λ is two modules. Dots
 are the modules whose row and column are both even; three 7×7 QR-style finders (ring, gap ring,
 3×3 core: 1:1:3:1:1) sit at the top-left ("corner"), top-right ("right") and bottom-left
 ("bottom") corners; the ID is carried by the row-0 dots at columns 8, 10, …, N−9 (bit b at
@@ -25,8 +27,8 @@ def _check_n_modules(n_modules: int) -> int:
     if isinstance(n_modules, bool) or not isinstance(n_modules, (int, np.integer)):
         raise ValueError(f"n_modules must be an integer, got {n_modules!r}")
     n = int(n_modules)
-    if n < 17 or (n - 1) % 4 != 0:
-        raise ValueError(f"n_modules must be 4k+1 and at least 17 (17, 21, …, 33, 37), got {n}")
+    if n < 17 or n % 2 == 0:
+        raise ValueError(f"n_modules must be odd and at least 17 (e.g. 33, 37, 39), got {n}")
     return n
 
 
@@ -73,7 +75,7 @@ class HPCode:
 
     Parameters
     ----------
-    n_modules : N, modules per side, 4k+1 ≥ 17 (33 for the published 17-period code).
+    n_modules : N, modules per side, odd ≥ 17 (33 for the published 17-period code).
     period : λ, the dot period in physical units (µm by convention); a module is λ/2.
     marker_id : the ID, 0 ≤ id < 2**id_bits.
 
@@ -119,6 +121,12 @@ class HPCode:
     def id_bits(self) -> int:
         """Number of ID bits, (N−15)/2."""
         return id_bit_count(self.n_modules)
+
+    @property
+    def centre_phase(self) -> float:
+        """Lattice phase (rad) of the fundamentals at the code origin: 0, or π when N = 4k+3
+        (the central module is then a gap between dots)."""
+        return float(np.pi * (((self.n_modules - 1) // 2) % 2))
 
     @property
     def module_size(self) -> float:

@@ -51,8 +51,12 @@ class EstimatorConfig(eqx.Module):
     bandwidth : σ of the Gaussian band-pass, as a fraction of the fundamental frequency |k|.
     diagonals : also use the diagonal peaks k_u ± k_v (≈ 1.2× instead of 1.4× the CRLB).
     iterations : band-pass re-centring iterations per pass.
-    passes : 1 = mask placed from the rough pose only; 2 = a second pass with the mask placed
-        from the first pass's pose (removes the residual bias).
+    passes : passes with a Hann window and fit weights masked to the periodic area (the first
+        placed from the rough pose, later ones from the previous pass); they give the lattice
+        frequencies (angle, period) and a centre.
+    symmetric_passes : passes that re-measure only the centre on the snapshot apodised by the
+        point-symmetric mask placed at the current centre (removes the bias of asymmetric
+        content: the corner finder, ID gaps).
     border_margin : modules excluded along the code border (the ID row and its mirror).
     corner_margin : modules excluded around the 8×8 finder corners (all four, for symmetry).
     taper : width (modules) of the mask's soft edges.
@@ -64,11 +68,12 @@ class EstimatorConfig(eqx.Module):
     diagonals: bool = eqx.field(static=True, default=True)
     iterations: int = eqx.field(static=True, default=2)
     passes: int = eqx.field(static=True, default=2)
+    symmetric_passes: int = eqx.field(static=True, default=2)
     border_margin: float = eqx.field(static=True, default=2.0)
     corner_margin: float = eqx.field(static=True, default=2.0)
-    taper: float = eqx.field(static=True, default=1.0)
+    taper: float = eqx.field(static=True, default=2.0)
     min_peak: float = eqx.field(static=True, default=1e-3)
-    max_residual: float = eqx.field(static=True, default=0.5)
+    max_residual: float = eqx.field(static=True, default=1.0)
 
 
 class PhaseEstimate(eqx.Module):
@@ -203,12 +208,16 @@ def _estimate_one(snapshot, rough, pixel_period, sign, n_modules: int, config: E
     comps = _COMPONENTS if config.diagonals else _COMPONENTS[:2]
     ks = [m * ku + n * kv for m, n in comps]
     sigma_f = config.bandwidth * 0.5 * (jnp.linalg.norm(ku) + jnp.linalg.norm(kv))
-    phase_pol = jnp.where(sign > 0, 0.0, jnp.pi).astype(dtype)
+    # phase of each component at the code origin: π for dark dots, and π per fundamental when
+    # the central module is a gap (N = 4k+3)
+    h = ((n_modules - 1) // 2) % 2
+    origin_phase = jnp.asarray([np.pi * h * (m + n) for m, n in comps], dtype)
+    phase_pol = origin_phase + jnp.where(sign > 0, 0.0, jnp.pi).astype(dtype)
     disc_radius = s / 2 - 3.0
 
-    def fields_at(k):
+    def fields_at(spec, k):
         g = jnp.exp(-((fx - k[0]) ** 2 + (fy - k[1]) ** 2) / (2 * sigma_f**2))
-        return jnp.fft.ifft2(spectrum * g)
+        return jnp.fft.ifft2(spec * g)
 
     def mask_for(cx, cy, theta, period):
         m_px = period / 2
@@ -242,15 +251,24 @@ def _estimate_one(snapshot, rough, pixel_period, sign, n_modules: int, config: E
     for _ in range(config.passes):
         weight_mask = mask_for(cx, cy, theta, period)
         for _ in range(config.iterations):
-            fits = [_plane_fit(fields_at(k), k, xs, ys, weight_mask) for k in ks]
+            fits = [_plane_fit(fields_at(spectrum, k), k, xs, ys, weight_mask) for k in ks]
             ks = [f[0] for f in fits]
-        gammas = [f[1] for f in fits]
-        weights = [f[2] for f in fits]
         residual = jnp.max(jnp.stack([f[3] for f in fits]))
-        centre, ku, kv = solve_pose(ks, gammas, weights, cx, cy)
+        centre, ku, kv = solve_pose(ks, [f[1] for f in fits], [f[2] for f in fits], cx, cy)
         cx, cy = centre[0], centre[1]
         theta = jnp.arctan2(ku[1] - kv[0], ku[0] + kv[1])
         period = 4 * jnp.pi / (jnp.linalg.norm(ku) + jnp.linalg.norm(kv))
+    for _ in range(config.symmetric_passes):
+        # apodise the snapshot itself with the point-symmetric mask placed at the current
+        # centre: the band-passed phases of a symmetric scene are odd about its centre, so the
+        # fitted planes vanish exactly there (for any real band-pass). Slopes stay from above.
+        weight_mask = mask_for(cx, cy, theta, period)
+        level = jnp.sum(weight_mask * snapshot) / jnp.sum(weight_mask)
+        sym_spectrum = jnp.fft.fft2(((snapshot - level) * weight_mask).astype(cdtype))
+        fits = [_plane_fit(fields_at(sym_spectrum, k), k, xs, ys, weight_mask) for k in ks]
+        gammas = [f[1] + (f[0] - k) @ jnp.stack([cx, cy]) for f, k in zip(fits, ks, strict=True)]
+        centre, _, _ = solve_pose(ks, gammas, [f[2] for f in fits], cx, cy)
+        cx, cy = centre[0], centre[1]
 
     theta_u = jnp.arctan2(ku[1], ku[0])
     theta_v = wrap_angle(jnp.arctan2(kv[1], kv[0]) - jnp.pi / 2)

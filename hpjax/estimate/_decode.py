@@ -1,0 +1,98 @@
+"""Reading the module grid at a measured pose: ID bits with a confidence, and a layout check."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..layout import HPCode, id_bit_columns
+
+
+def sample_bilinear(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Bilinear samples of ``image`` at (x, y) px (pixel centres at integers); NaN outside."""
+    rows, cols = image.shape
+    x = np.asarray(x, float)
+    y = np.asarray(y, float)
+    inside = (x >= 0) & (x <= cols - 1) & (y >= 0) & (y <= rows - 1)
+    xc = np.clip(x, 0, cols - 1)
+    yc = np.clip(y, 0, rows - 1)
+    x0 = np.minimum(np.floor(xc).astype(int), cols - 2 if cols > 1 else 0)
+    y0 = np.minimum(np.floor(yc).astype(int), rows - 2 if rows > 1 else 0)
+    x1 = np.minimum(x0 + 1, cols - 1)
+    y1 = np.minimum(y0 + 1, rows - 1)
+    fx, fy = xc - x0, yc - y0
+    v = (image[y0, x0] * (1 - fx) * (1 - fy) + image[y0, x1] * fx * (1 - fy)
+         + image[y1, x0] * (1 - fx) * fy + image[y1, x1] * fx * fy)
+    return np.where(inside, v, np.nan)
+
+
+def module_levels(image, n_modules, x, y, theta, module_px, samples: int = 3) -> np.ndarray:
+    """Mean image level over the central half of every module, N×N [row, col] (NaN outside)."""
+    idx = np.arange(n_modules) - (n_modules - 1) / 2
+    off = (np.arange(samples) - (samples - 1) / 2) / samples * 0.5  # within ±¼ module
+    uu = idx[None, :, None, None] + off[None, None, None, :]
+    vv = idx[:, None, None, None] + off[None, None, :, None]
+    uu, vv = np.broadcast_arrays(uu, vv)
+    c, s = np.cos(theta), np.sin(theta)
+    px = x + (c * uu - s * vv) * module_px
+    py = y + (s * uu + c * vv) * module_px
+    return sample_bilinear(image, px, py).mean(axis=(2, 3))
+
+
+def read_grid(image, n_modules, x, y, theta, module_px, polarity):
+    """Dot-coloured modules (N×N bool) read at a pose, and each module's margin (0…1).
+
+    The threshold is midway between the medians of the expected dot and background modules of
+    an ID-0 layout (the ID row excluded); the margin is |level − threshold| / half-contrast.
+    """
+    levels = module_levels(image, n_modules, x, y, theta, module_px)
+    if polarity == "dark":
+        levels = -levels
+    expected = HPCode(n_modules).modules
+    known = np.ones_like(expected)
+    known[0, id_bit_columns(n_modules)] = False
+    finite = np.isfinite(levels)
+    if not finite[known].all():
+        return None, None
+    dot = np.median(levels[expected & known])
+    bg = np.median(levels[~expected & known])
+    half = 0.5 * (dot - bg)
+    if not half > 0:
+        return None, None
+    mid = 0.5 * (dot + bg)
+    return levels > mid, np.abs(levels - mid) / half
+
+
+def decode(image, n_modules, x, y, theta, module_px, polarity):
+    """ID, ID confidence and layout match of a code at a measured pose.
+
+    Each ID bit is compared with a local threshold, midway between its neighbouring dots (row
+    2) and gaps (rows 0–1), so illumination gradients do not flip bits.
+
+    Returns ``(marker_id, id_confidence, layout_match)``: the ID (a missing dot means 1), the
+    smallest margin of an ID bit (0…1; ≥ 0.5 is clear), and the fraction of modules, ID bits
+    excluded, that agree with the layout. ``(-1, 0.0, 0.0)`` when the grid cannot be read.
+    """
+    levels = module_levels(image, n_modules, x, y, theta, module_px)
+    grid, _ = read_grid(image, n_modules, x, y, theta, module_px, polarity)
+    if grid is None:
+        return -1, 0.0, 0.0
+    if polarity == "dark":
+        levels = -levels
+    cols = id_bit_columns(n_modules)
+    bits, margins = [], []
+    for c in cols:
+        dots = levels[2, [c - 2, c, c + 2]]
+        gaps = np.concatenate([levels[1, c - 1 : c + 2], levels[0, [c - 1, c + 1]]])
+        dot, gap = np.nanmedian(dots), np.nanmedian(gaps)
+        half = 0.5 * (dot - gap)
+        mid = 0.5 * (dot + gap)
+        value = levels[0, c]
+        bits.append(value < mid)
+        margins.append(abs(value - mid) / half if half > 0 else 0.0)
+    marker_id = int(sum(int(b) << i for i, b in enumerate(bits)))
+    confidence = float(np.clip(np.min(margins), 0, 1)) if len(cols) else 1.0
+    expected = HPCode(n_modules, 1.0, marker_id).modules
+    known = np.ones_like(expected)
+    known[0, cols] = False
+    match = float(np.mean(grid[known] == expected[known]))
+    return marker_id, confidence, match

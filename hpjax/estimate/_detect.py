@@ -1,0 +1,260 @@
+"""``detect``: image → finder triples → snapshots → batched fine estimate → ID → markers."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax.numpy as jnp
+import numpy as np
+
+from .._pose import Pose
+from ..layout import FINDER_SIZE
+from ._decode import decode
+from ._finders import CoarseCode, find_finders, group_triples, nearest_code_size
+from ._marker import Marker
+from ._phase import OK, STATUS_NAMES, EstimatorConfig, estimate
+
+SNAPSHOT_SIZES = (64, 128, 256, 512, 1024)
+
+
+def as_gray_image(image) -> np.ndarray:
+    """A 2-D float64 array from a gray or RGB(A) image; ``ValueError`` for anything else."""
+    arr = np.asarray(image)
+    if arr.dtype == object or not (np.issubdtype(arr.dtype, np.number) or arr.dtype == bool):
+        raise ValueError(f"image must be a numeric array, got dtype {arr.dtype}")
+    if arr.ndim == 3 and arr.shape[-1] in (3, 4):
+        arr = arr[..., :3].astype(np.float64) @ np.array([0.2126, 0.7152, 0.0722])
+    elif arr.ndim == 3 and arr.shape[-1] == 1:
+        arr = arr[..., 0]
+    if arr.ndim != 2:
+        raise ValueError(
+            f"image must be 2-D (rows, cols) or RGB (rows, cols, 3), got shape {arr.shape}"
+        )
+    return arr.astype(np.float64)
+
+
+def snapshot_size_for(code: CoarseCode) -> int:
+    """Smallest standard snapshot size holding the rotated code and a module of margin."""
+    side = (code.n_modules + 2) * code.module * math.sqrt(2)
+    for s in SNAPSHOT_SIZES:
+        if s >= side:
+            return s
+    return SNAPSHOT_SIZES[-1]
+
+
+def extract_snapshot(image: np.ndarray, cx: float, cy: float, size: int):
+    """S×S crop centred on (cx, cy), padded with the crop's mean where it leaves the image.
+
+    Returns the snapshot and its top-left offset (col, row) in image pixels.
+    """
+    rows, cols = image.shape
+    ox = int(round(cx)) - size // 2
+    oy = int(round(cy)) - size // 2
+    r0, r1 = max(oy, 0), min(oy + size, rows)
+    c0, c1 = max(ox, 0), min(ox + size, cols)
+    part = image[r0:r1, c0:c1]
+    fill = float(np.mean(part)) if part.size else 0.0
+    snap = np.full((size, size), fill)
+    if part.size:
+        snap[r0 - oy : r1 - oy, c0 - ox : c1 - ox] = part
+    return snap, (ox, oy)
+
+
+def _inside(image_shape, code: CoarseCode, margin_modules: float = 1.0) -> bool:
+    rows, cols = image_shape
+    h = (code.n_modules / 2 + margin_modules) * code.module
+    ct, st = math.cos(code.theta), math.sin(code.theta)
+    for su, sv in ((-1, -1), (1, -1), (1, 1), (-1, 1)):
+        x = code.x + (ct * su - st * sv) * h
+        y = code.y + (st * su + ct * sv) * h
+        if not (0 <= x <= cols - 1 and 0 <= y <= rows - 1):
+            return False
+    return True
+
+
+def _pad_batch(n: int) -> int:
+    return 1 << max(0, (n - 1).bit_length())
+
+
+def detect(
+    image,
+    period: float = 1.0,
+    *,
+    n_modules: int | None = None,
+    polarity: str | None = None,
+    snapshot: int | None = None,
+    config: EstimatorConfig | None = None,
+    min_layout_match: float = 0.85,
+    finder_options: dict | None = None,
+) -> list[Marker]:
+    """Find and measure every HP code in an image.
+
+    Parameters
+    ----------
+    image : 2-D gray or RGB(A) array, any numeric dtype (DN).
+    period : the codes' period λ in physical units (µm): pixel size = λ / pixel period.
+    n_modules : expected N (odd ≥ 17); None accepts any.
+    polarity : "bright" / "dark" to search one polarity only; None searches both.
+    snapshot : snapshot size S (px) for the fine estimator; None picks the smallest of
+        64…1024 that holds the rotated code.
+    config : options of the fine estimator.
+    min_layout_match : fraction of modules (ID row excluded) that must read as the HP-code
+        layout at the measured pose; candidates below it (e.g. plain QR codes, clutter) are
+        not HP codes and are dropped.
+    finder_options : keyword options of :func:`find_finders`.
+
+    Returns
+    -------
+    Markers sorted by ID then position. A code too close to the border to measure is reported
+    with status "border" and its coarse pose; a failed fine estimate keeps its status name.
+    Never raises for image content; ``ValueError`` for an invalid image or period.
+    """
+    img = as_gray_image(image)
+    if not (isinstance(period, (int, float, np.floating, np.integer)) and period > 0
+            and math.isfinite(period)):
+        raise ValueError(f"period must be a positive number (physical units), got {period!r}")
+    if polarity not in (None, "bright", "dark"):
+        raise ValueError(f"polarity must be None, 'bright' or 'dark', got {polarity!r}")
+    if snapshot is not None and (int(snapshot) < 16 or int(snapshot) % 2):
+        raise ValueError(f"snapshot must be an even size ≥ 16 px, got {snapshot!r}")
+    if min(img.shape) < 16:
+        return []
+    finite = np.isfinite(img)
+    if not finite.all():
+        if not finite.any():
+            return []
+        img = np.where(finite, img, np.median(img[finite]))
+    if float(np.ptp(img)) == 0.0:
+        return []
+
+    finders = find_finders(img, polarity=polarity, **(finder_options or {}))
+    coarse = group_triples(finders, n_modules=n_modules)
+
+    config = EstimatorConfig() if config is None else config
+    markers: list[Marker] = []
+    inside = []
+    for code in coarse:
+        if _inside(img.shape, code):
+            inside.append(code)
+        else:
+            markers.extend(_coarse_marker(img, code, period, "border", min_layout_match))
+    results = _measure(img, inside, snapshot, config)
+    # the finder module estimate gives N only to ±2: re-derive it from the finder spacing and
+    # the measured lattice period, and measure again where it changes
+    redo = {}
+    for i, (code, res) in enumerate(zip(inside, results, strict=True)):
+        if res["status"] != OK or n_modules is not None:
+            continue
+        spacing = code.module * (code.n_modules - FINDER_SIZE)
+        n_fine = nearest_code_size(spacing / (res["pixel_period"] / 2) + FINDER_SIZE)
+        if n_fine != code.n_modules:
+            module = spacing / (n_fine - FINDER_SIZE)
+            redo[i] = dataclasses.replace(code, n_modules=n_fine, module=module)
+    if redo:
+        for i, res in zip(redo, _measure(img, list(redo.values()), snapshot, config),
+                          strict=True):
+            inside[i], results[i] = redo[i], res
+    for code, res in zip(inside, results, strict=True):
+        if res["status"] != OK:
+            markers.extend(
+                _coarse_marker(img, code, period, STATUS_NAMES[res["status"]], min_layout_match)
+            )
+            continue
+        n = code.n_modules
+        lam = res["pixel_period"]
+        marker_id, conf, match = decode(img, n, res["x"], res["y"], res["theta"], lam / 2,
+                                        code.polarity)
+        if match < min_layout_match:
+            continue
+        quality = {k: res[k] for k in _QUALITY}
+        quality.update(id_confidence=conf, layout_match=match, snapshot=res["snapshot"])
+        markers.append(
+            Marker(
+                id=marker_id,
+                pose=Pose(res["x"], res["y"], res["theta"]),
+                pixel_size=period / lam,
+                n_modules=n,
+                polarity=code.polarity,
+                period=float(period),
+                status="ok",
+                quality=quality,
+            )
+        )
+    markers.sort(key=lambda m: (m.id, float(m.pose.y), float(m.pose.x)))
+    return markers
+
+
+def _measure(img, codes: list[CoarseCode], snapshot, config) -> list[dict]:
+    """Fine estimates of coarse codes, batched per (snapshot size, N); image coordinates."""
+    dtype = np.dtype(jnp.result_type(float))
+    groups: dict[tuple[int, int], list[int]] = {}
+    for i, code in enumerate(codes):
+        size = int(snapshot) if snapshot is not None else snapshot_size_for(code)
+        groups.setdefault((size, code.n_modules), []).append(i)
+    out: list[dict] = [{} for _ in codes]
+    for (size, n), index in groups.items():
+        members = [codes[i] for i in index]
+        snaps, offsets = zip(*(extract_snapshot(img, c.x, c.y, size) for c in members),
+                             strict=True)
+        nb = _pad_batch(len(members))
+        batch = np.zeros((nb, size, size), dtype)
+        batch[: len(members)] = np.stack(snaps)
+        pad = nb - len(members)
+
+        def column(values, fill, pad=pad):
+            return np.asarray(list(values) + [fill] * pad, dtype)
+
+        rough = Pose(
+            column((c.x - o[0] for c, o in zip(members, offsets, strict=True)), size / 2),
+            column((c.y - o[1] for c, o in zip(members, offsets, strict=True)), size / 2),
+            column((c.theta for c in members), 0.0),
+        )
+        result = estimate(
+            batch,
+            rough,
+            column((c.pixel_period for c in members), 8.0),
+            n_modules=n,
+            polarity=column((1.0 if c.polarity == "bright" else -1.0 for c in members), 1.0),
+            config=config,
+        )
+        flat = {k: np.asarray(v) for k, v in _flatten(result).items()}
+        for j, (i, (ox, oy)) in enumerate(zip(index, offsets, strict=True)):
+            res = {k: float(v[j]) for k, v in flat.items()}
+            res["status"] = int(flat["status"][j])
+            res["x"] += ox
+            res["y"] += oy
+            res["snapshot"] = size
+            out[i] = res
+    return out
+
+
+_QUALITY = ("pixel_period", "period_u", "period_v", "theta_u", "theta_v", "non_orthogonality",
+            "peak_power", "residual_rms")
+
+
+def _flatten(result) -> dict:
+    out = {k: getattr(result, k) for k in _QUALITY}
+    out.update(x=result.pose.x, y=result.pose.y, theta=result.pose.theta, status=result.status)
+    return out
+
+
+def _coarse_marker(img, code: CoarseCode, period, status, min_layout_match):
+    """A marker with the coarse pose only (measurement failed or impossible)."""
+    marker_id, conf, match = decode(img, code.n_modules, code.x, code.y, code.theta,
+                                    code.module, code.polarity)
+    if status != "border" and match < min_layout_match:
+        return []
+    return [
+        Marker(
+            id=marker_id,
+            pose=Pose(code.x, code.y, code.theta),
+            pixel_size=period / code.pixel_period,
+            n_modules=code.n_modules,
+            polarity=code.polarity,
+            period=float(period),
+            status=status,
+            quality={"id_confidence": conf, "layout_match": match,
+                     "pixel_period": code.pixel_period},
+        )
+    ]
