@@ -4,7 +4,12 @@ from importlib.metadata import PackageNotFoundError, version
 
 from ._pose import Pose as Pose
 from ._pose import wrap_angle as wrap_angle
-from .estimate._marker import Marker as Marker
+from .estimate import EstimatorConfig as EstimatorConfig
+from .estimate import Marker as Marker
+from .estimate import PhaseEstimate as PhaseEstimate
+from .estimate import detect as detect
+from .estimate import estimate as estimate
+from .estimate import relative_pose as relative_pose
 from .layout import HPCode as HPCode
 from .render import Camera as Camera
 from .render import render as render

@@ -1,1 +1,15 @@
 """Fine phase estimation, coarse detection, ID decoding, baselines and refinement."""
+
+from ._baselines import centroid_centre as centroid_centre
+from ._baselines import finder_centre as finder_centre
+from ._decode import decode as decode
+from ._detect import detect as detect
+from ._detect import extract_snapshot as extract_snapshot
+from ._finders import find_finders as find_finders
+from ._finders import group_triples as group_triples
+from ._marker import Marker as Marker
+from ._phase import STATUS_NAMES as STATUS_NAMES
+from ._phase import EstimatorConfig as EstimatorConfig
+from ._phase import PhaseEstimate as PhaseEstimate
+from ._phase import estimate as estimate
+from ._relative import relative_pose as relative_pose

@@ -66,7 +66,7 @@ class EstimatorConfig(eqx.Module):
 
     bandwidth: float = eqx.field(static=True, default=0.3)
     diagonals: bool = eqx.field(static=True, default=True)
-    iterations: int = eqx.field(static=True, default=2)
+    iterations: int = eqx.field(static=True, default=2)  # ≥ 1
     passes: int = eqx.field(static=True, default=2)
     symmetric_passes: int = eqx.field(static=True, default=2)
     border_margin: float = eqx.field(static=True, default=2.0)
@@ -114,12 +114,15 @@ def periodic_area_weight(u, v, n_modules: int, config: EstimatorConfig):
 
     Point-symmetric about the code centre: the code square less a border, less all four 8×8
     corner squares (three finders with their separators, and the mirror of the corner finder).
+    For N < 33 the margins and taper shrink (down to ¼ at N = 17) so that some area is left.
     """
     half = n_modules / 2
-    tw = config.taper
-    inner = half - config.border_margin - tw / 2
+    # small codes (N < 33) are mostly finders: shrink the margins so some area is left
+    shrink = min(1.0, max(0.25, (n_modules - 17) / 16))
+    tw = config.taper * shrink
+    inner = half - config.border_margin * shrink - tw / 2
     body = _smooth_step((inner - jnp.abs(u)) / tw) * _smooth_step((inner - jnp.abs(v)) / tw)
-    corner_edge = half - (FINDER_SIZE + 1) - config.corner_margin - tw / 2
+    corner_edge = max(half - (FINDER_SIZE + 1) - config.corner_margin * shrink - tw / 2, 1.0)
     cu = _smooth_step((jnp.abs(u) - corner_edge) / tw)
     cv = _smooth_step((jnp.abs(v) - corner_edge) / tw)
     return body * (1 - cu * cv)
@@ -206,7 +209,8 @@ def _estimate_one(snapshot, rough, pixel_period, sign, n_modules: int, config: E
     ku = _peak_search(power, fx, fy, k0 * jnp.stack([c0, s0]), 0.25 * k0)
     kv = _peak_search(power, fx, fy, k0 * jnp.stack([-s0, c0]), 0.25 * k0)
     comps = _COMPONENTS if config.diagonals else _COMPONENTS[:2]
-    ks = [m * ku + n * kv for m, n in comps]
+    coeff = jnp.asarray(comps, dtype)  # (P, 2): k_i = m k_u + n k_v
+    ks = coeff @ jnp.stack([ku, kv])  # (P, 2)
     sigma_f = config.bandwidth * 0.5 * (jnp.linalg.norm(ku) + jnp.linalg.norm(kv))
     # phase of each component at the code origin: π for dark dots, and π per fundamental when
     # the central module is a gap (N = 4k+3)
@@ -215,9 +219,14 @@ def _estimate_one(snapshot, rough, pixel_period, sign, n_modules: int, config: E
     phase_pol = origin_phase + jnp.where(sign > 0, 0.0, jnp.pi).astype(dtype)
     disc_radius = s / 2 - 3.0
 
-    def fields_at(spec, k):
-        g = jnp.exp(-((fx - k[0]) ** 2 + (fy - k[1]) ** 2) / (2 * sigma_f**2))
-        return jnp.fft.ifft2(spec * g)
+    def fit_all(spec, ks, weight_mask):
+        """Band-pass around every component at once, and fit each phase plane."""
+        g = jnp.exp(-((fx[None] - ks[:, 0, None, None]) ** 2
+                      + (fy[None] - ks[:, 1, None, None]) ** 2) / (2 * sigma_f**2))
+        fields = jnp.fft.ifft2(spec[None] * g)
+        return jax.vmap(_plane_fit, in_axes=(0, 0, None, None, None))(
+            fields, ks, xs, ys, weight_mask
+        )
 
     def mask_for(cx, cy, theta, period):
         m_px = period / 2
@@ -228,47 +237,55 @@ def _estimate_one(snapshot, rough, pixel_period, sign, n_modules: int, config: E
             xs, ys, cx, cy, disc_radius - m_px, m_px
         )
 
-    def solve_pose(ks, gammas, weights, cx, cy):
-        kmat = jnp.stack(ks)  # (P, 2)
-        rhs0 = phase_pol - jnp.stack(gammas)
+    def solve_pose(kmat, gammas, weights, cx, cy):
+        rhs0 = phase_pol - gammas
         # resolve 2kπ with the fundamentals first, then the diagonals with that centre
         cr = jnp.stack([cx, cy])
         n_f = jnp.round((kmat[:2] @ cr - rhs0[:2]) / (2 * jnp.pi))
         c_f = jnp.linalg.solve(kmat[:2], rhs0[:2] + 2 * jnp.pi * n_f)
         n_all = jnp.round((kmat @ c_f - rhs0) / (2 * jnp.pi))
         rhs = rhs0 + 2 * jnp.pi * n_all
-        w = jnp.stack(weights)
-        w = w / jnp.sum(w)
+        w = weights / jnp.sum(weights)
         normal = (kmat * w[:, None]).T @ kmat
         centre = jnp.linalg.solve(normal, (kmat * w[:, None]).T @ rhs)
         # lattice basis (k_u, k_v) from all observed components, weighted
-        coeff = jnp.asarray(comps, dtype)  # (P, 2): k_i = m k_u + n k_v
         basis = jnp.linalg.solve((coeff * w[:, None]).T @ coeff, (coeff * w[:, None]).T @ kmat)
         return centre, basis[0], basis[1]
 
-    cx, cy, theta, period = rough.x, rough.y, rough.theta, pixel_period
-    residual = jnp.zeros((), dtype)
-    for _ in range(config.passes):
+    def hann_pass(_, carry):
+        cx, cy, theta, period, ks, ku, kv, residual = carry
         weight_mask = mask_for(cx, cy, theta, period)
-        for _ in range(config.iterations):
-            fits = [_plane_fit(fields_at(spectrum, k), k, xs, ys, weight_mask) for k in ks]
-            ks = [f[0] for f in fits]
-        residual = jnp.max(jnp.stack([f[3] for f in fits]))
-        centre, ku, kv = solve_pose(ks, [f[1] for f in fits], [f[2] for f in fits], cx, cy)
-        cx, cy = centre[0], centre[1]
+
+        def iterate(_, ks):
+            return fit_all(spectrum, ks, weight_mask)[0]
+
+        ks = jax.lax.fori_loop(0, config.iterations - 1, iterate, ks)
+        ks, gammas, weights, rms = fit_all(spectrum, ks, weight_mask)
+        centre, ku, kv = solve_pose(ks, gammas, weights, cx, cy)
         theta = jnp.arctan2(ku[1] - kv[0], ku[0] + kv[1])
         period = 4 * jnp.pi / (jnp.linalg.norm(ku) + jnp.linalg.norm(kv))
-    for _ in range(config.symmetric_passes):
+        return centre[0], centre[1], theta, period, ks, ku, kv, jnp.max(rms)
+
+    def symmetric_pass(_, carry):
         # apodise the snapshot itself with the point-symmetric mask placed at the current
         # centre: the band-passed phases of a symmetric scene are odd about its centre, so the
         # fitted planes vanish exactly there (for any real band-pass). Slopes stay from above.
+        cx, cy = carry
         weight_mask = mask_for(cx, cy, theta, period)
         level = jnp.sum(weight_mask * snapshot) / jnp.sum(weight_mask)
         sym_spectrum = jnp.fft.fft2(((snapshot - level) * weight_mask).astype(cdtype))
-        fits = [_plane_fit(fields_at(sym_spectrum, k), k, xs, ys, weight_mask) for k in ks]
-        gammas = [f[1] + (f[0] - k) @ jnp.stack([cx, cy]) for f, k in zip(fits, ks, strict=True)]
-        centre, _, _ = solve_pose(ks, gammas, [f[2] for f in fits], cx, cy)
-        cx, cy = centre[0], centre[1]
+        k_fit, gammas, weights, _ = fit_all(sym_spectrum, ks, weight_mask)
+        # planes re-expressed with the fixed frequencies, at the current centre
+        gammas = gammas + (k_fit - ks) @ jnp.stack([cx, cy])
+        centre, _, _ = solve_pose(ks, gammas, weights, cx, cy)
+        return centre[0], centre[1]
+
+    carry = (rough.x, rough.y, rough.theta, jnp.asarray(pixel_period, dtype), ks, ku, kv,
+             jnp.zeros((), dtype))
+    cx, cy, theta, period, ks, ku, kv, residual = jax.lax.fori_loop(
+        0, config.passes, hann_pass, carry
+    )
+    cx, cy = jax.lax.fori_loop(0, config.symmetric_passes, symmetric_pass, (cx, cy))
 
     theta_u = jnp.arctan2(ku[1], ku[0])
     theta_v = wrap_angle(jnp.arctan2(kv[1], kv[0]) - jnp.pi / 2)
@@ -314,7 +331,7 @@ def _estimate_batch(snapshots, rough, pixel_period, sign, n_modules, config):
 
 
 def estimate(
-    snapshots: Float[ArrayLike, "*batch S S"],
+    snapshots: Float[ArrayLike, "..."],
     rough: Pose,
     pixel_period: Float[ArrayLike, "*batch"],
     *,

@@ -1,0 +1,430 @@
+"""``refine``: maximum-likelihood refinement of measured markers against the renderer.
+
+Each marker's pose (x, y, θ) and pixel size are fitted, with the background, contrast and PSF σ
+as nuisance parameters, by Levenberg–Marquardt (optimistix) on a square crop of the image around
+the marker: residuals ``(image − model)/std`` with the model rendered by the same forward model as
+:func:`hpjax.render` (:func:`hpjax.bounds.noise_free_image`). For Gaussian noise this is the
+maximum-likelihood estimate, which reaches the Cramér–Rao bound of :func:`hpjax.crlb` (Kay,
+*Fundamentals of Statistical Signal Processing, Vol. 1*, 1993, §7.5: the MLE is asymptotically
+efficient).
+
+Refinement needs the forward model, so — like the bound — this module imports the renderer
+(DESIGN §3: the only other place that does is :mod:`hpjax.bounds`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+
+from .._pose import Pose, wrap_angle
+from ..bounds import chunk_size, noise_free_image, pixel_variance
+from ..layout import HPCode
+from ..render._camera import Camera
+from ..render._optics import window_half_width
+from ._marker import STATUS_OK, Marker
+
+REFINE_STATUS = ("converged", "max-steps", "non-finite", "moved-too-far", "border", "failed")
+"""Values of ``quality["refine_status"]``; the integer codes of the compiled core index this."""
+
+MAX_MOVE = 1.0
+"""px: a fit that moves any corner of the code farther than this from the start is rejected."""
+
+SIGMA_HEADROOM = 1.2
+"""The model's module window is sized for a PSF σ up to this × the starting σ (beyond, the
+truncation at 6.5·1.2 = 7.8 starting σ still leaves an erf tail far below 1e-8 of the contrast
+for a σ 50 % larger)."""
+
+_CONVERGED, _MAX_STEPS, _NON_FINITE, _MOVED, _BORDER, _FAILED = range(6)
+
+_TRACES = [0]
+"""Number of times the compiled core was traced (tests check one compilation per batch)."""
+
+
+class _GridCode(HPCode):
+    """An :class:`HPCode` whose module grid is an array (possibly traced).
+
+    The renderer reads only ``n_modules``, ``module_size`` and ``modules`` of a code, so markers
+    with different IDs (different grids) but the same N and period can share one compiled,
+    vmapped fit. Host-side only inside the compiled core; never hashed or used as a static.
+    """
+
+    def __init__(self, n_modules: int, period: float, grid):
+        super().__init__(n_modules, period, 0)
+        object.__setattr__(self, "_grid_array", grid)
+
+    @property
+    def modules(self):
+        return self._grid_array
+
+
+class _Config(eqx.Module):
+    """Static configuration of one compiled batch fit (hashable: all fields static)."""
+
+    n_modules: int = eqx.field(static=True)
+    period: float = eqx.field(static=True)
+    crop: tuple[int, int] = eqx.field(static=True)
+    hs: tuple = eqx.field(static=True)
+    chunk: int = eqx.field(static=True)
+    quadrature: int = eqx.field(static=True)
+    noise: str = eqx.field(static=True)
+    fit_psf: bool = eqx.field(static=True)
+    max_steps: int = eqx.field(static=True)
+    rtol: float = eqx.field(static=True)
+    atol: float = eqx.field(static=True)
+
+
+def _unpack(p, start, cfg: _Config):
+    """Physical parameters from the O(1)-scaled offsets ``p`` of the LM problem.
+
+    p = (Δx px, Δy px, R·Δθ, R·Δlog s, Δbackground/contrast₀, Δcontrast/contrast₀[, Δlog σ]),
+    R = the half side of the code (px): every entry is about a displacement in px or a relative
+    change, so LM's damping and tolerances see commensurate parameters.
+    """
+    x0, y0, th0, s0, b0, c0, sig0, radius = start
+    x = x0 + p[0]
+    y = y0 + p[1]
+    th = th0 + p[2] / radius
+    s = s0 * jnp.exp(p[3] / radius)
+    b = b0 + c0 * p[4]
+    c = c0 * (1 + p[5])
+    sig = sig0 * jnp.exp(p[6]) if cfg.fit_psf else sig0
+    return x, y, th, s, b, c, sig
+
+
+def _corners(x, y, th, s, half):
+    """Image positions (px) of the code's four corners, (4, 2)."""
+    u = jnp.array([-1.0, 1.0, 1.0, -1.0], dtype=jnp.result_type(x)) * half
+    v = jnp.array([-1.0, -1.0, 1.0, 1.0], dtype=jnp.result_type(x)) * half
+    c, sn = jnp.cos(th), jnp.sin(th)
+    return jnp.stack([x + (c * u - sn * v) / s, y + (sn * u + c * v) / s], axis=-1)
+
+
+def _fit_one(image, offset, pose0, s0, sign, grid, mask, camera: Camera, cfg: _Config):
+    """LM fit of one marker on its crop; returns parameters, steps, status, χ²_red, stds."""
+    dtype = image.dtype
+    crop = jax.lax.dynamic_slice(image, (offset[0], offset[1]), cfg.crop)
+    code = _GridCode(cfg.n_modules, cfg.period, grid)
+    half = cfg.n_modules * cfg.period / 4  # half side (physical units)
+    x0 = pose0[0] - offset[1].astype(dtype)
+    y0 = pose0[1] - offset[0].astype(dtype)
+    th0 = pose0[2]
+    sig0 = jnp.asarray(camera.psf_sigma, dtype)
+    radius = half / s0
+    saturation = None if camera.full_well is None else camera.full_well / camera.gain
+    common = dict(quadrature=cfg.quadrature, hs=cfg.hs, chunk=cfg.chunk)
+
+    # start of background and contrast: linear least squares on the start coverage
+    cov0 = noise_free_image((code,), (Pose(x0, y0, th0),), cfg.crop, pixel_size=s0,
+                            psf_sigma=sig0, background=0.0, contrast=1.0, sign=sign, **common)
+    m = mask
+    sm, sg, sgg = jnp.sum(m), jnp.sum(m * cov0), jnp.sum(m * cov0 * cov0)
+    si, sgi = jnp.sum(m * crop), jnp.sum(m * cov0 * crop)
+    det = sm * sgg - sg * sg
+    b_ls = (sgg * si - sg * sgi) / det
+    c_ls = (sm * sgi - sg * si) / det
+    good = jnp.isfinite(b_ls) & jnp.isfinite(c_ls) & (c_ls > 0) & (det > 1e-6 * sm * sgg)
+    b0 = jnp.where(good, b_ls, jnp.asarray(camera.background, dtype))
+    c0 = jnp.where(good, c_ls, jnp.asarray(camera.contrast, dtype))
+
+    # fixed noise weights from the start model (read², + shot noise when camera.gain is set)
+    if cfg.noise == "none":
+        inv_std = m
+    else:
+        mu0 = b0 + c0 * cov0
+        var = pixel_variance(mu0, camera, "shot" if cfg.noise == "shot" else "read")
+        floor = jnp.finfo(dtype).tiny if camera.gain is None else (1 / camera.gain) ** 2
+        inv_std = m / jnp.sqrt(jnp.maximum(var, floor))
+
+    start = (x0, y0, th0, s0, b0, c0, sig0, radius)
+
+    def residuals(p, args):
+        crop_, w = args
+        x, y, th, s, b, c, sig = _unpack(p, start, cfg)
+        model = noise_free_image((code,), (Pose(x, y, th),), cfg.crop, pixel_size=s,
+                                 psf_sigma=sig, background=b, contrast=c, sign=sign,
+                                 saturation=saturation, **common)
+        return (w * (crop_ - model)).reshape(-1)
+
+    n_par = 7 if cfg.fit_psf else 6
+    p0 = jnp.zeros(n_par, dtype)
+    solver = optx.LevenbergMarquardt(rtol=cfg.rtol, atol=cfg.atol)
+    sol = optx.least_squares(residuals, solver, p0, args=(crop, inv_std),
+                             max_steps=cfg.max_steps, throw=False)
+    p = sol.value
+    steps = sol.stats["num_steps"]
+
+    r = residuals(p, (crop, inv_std))
+    dof = jnp.maximum(jnp.sum(m > 0) - n_par, 1)
+    chi2 = jnp.sum(r * r) / dof
+    # Gauss–Newton covariance at the solution (× χ²_red when the noise is unknown)
+    _, lin = jax.linearize(lambda q: residuals(q, (crop, inv_std)), p)
+    jac = jax.vmap(lin, out_axes=1)(jnp.eye(n_par, dtype=dtype))
+    fisher = jac.T @ jac
+    d = jnp.sqrt(jnp.diagonal(fisher))
+    cov = jnp.linalg.inv(fisher / (d[:, None] * d[None, :])) / (d[:, None] * d[None, :])
+    if cfg.noise == "none":
+        cov = cov * chi2
+    sd = jnp.sqrt(jnp.diagonal(cov))
+
+    x, y, th, s, b, c, sig = _unpack(p, start, cfg)
+    moved = jnp.max(jnp.linalg.norm(_corners(x, y, th, s, half) - _corners(x0, y0, th0, s0, half),
+                                    axis=-1))
+    finite = jnp.all(jnp.isfinite(p)) & jnp.isfinite(chi2)
+    status = jnp.where(
+        sol.result == optx.RESULTS.successful, _CONVERGED,
+        jnp.where(sol.result == optx.RESULTS.nonlinear_max_steps_reached, _MAX_STEPS, _FAILED))
+    status = jnp.where(finite, status, _NON_FINITE)
+    status = jnp.where(finite & (moved > MAX_MOVE), _MOVED, status)
+    keep = (status == _CONVERGED) | (status == _MAX_STEPS)
+    out = jnp.stack([x + offset[1].astype(dtype), y + offset[0].astype(dtype), th, s, b, c,
+                     jnp.asarray(sig, dtype)])
+    start_out = jnp.stack([pose0[0], pose0[1], th0, s0, b0, c0, sig0])
+    out = jnp.where(keep, out, start_out)
+    std = jnp.stack([sd[0], sd[1], sd[2] / radius, s * sd[3] / radius])
+    return out, steps, status, chi2, moved, std
+
+
+@eqx.filter_jit
+def _fit_batch(image, offsets, poses0, s0, signs, grids, masks, camera, cfg):
+    _TRACES[0] += 1
+    return jax.vmap(lambda o, p, s, sg, g, m: _fit_one(image, o, p, s, sg, g, m, camera, cfg))(
+        offsets, poses0, s0, signs, grids, masks)
+
+
+# ------------------------------------------------------------------------------------------
+# host side
+# ------------------------------------------------------------------------------------------
+def _finite_pose(mk: Marker) -> bool:
+    vals = [float(np.asarray(v)) for v in (mk.pose.x, mk.pose.y, mk.pose.theta, mk.pixel_size)]
+    return bool(np.all(np.isfinite(vals))) and vals[3] > 0
+
+
+def _footprint_mask(rows, cols, r0, c0, mk: Marker, margin_px: float) -> np.ndarray:
+    """Crop pixels (rows×cols at offset r0, c0) within ``margin_px`` of marker ``mk``'s code."""
+    yy, xx = np.mgrid[r0:r0 + rows, c0:c0 + cols].astype(float)
+    s = float(mk.pixel_size)
+    th = float(np.asarray(mk.pose.theta))
+    dx, dy = xx - float(np.asarray(mk.pose.x)), yy - float(np.asarray(mk.pose.y))
+    u = (np.cos(th) * dx + np.sin(th) * dy) * s
+    v = (-np.sin(th) * dx + np.cos(th) * dy) * s
+    half = mk.n_modules * mk.period / 4 + margin_px * s
+    return (np.abs(u) <= half) & (np.abs(v) <= half)
+
+
+def _id_mask(rows, cols, r0, c0, mk: Marker, margin_px: float) -> np.ndarray:
+    """Crop pixels near the ID-bit modules (used when the ID is unknown, ``id < 0``)."""
+    code = HPCode(mk.n_modules, mk.period, 0)
+    yy, xx = np.mgrid[r0:r0 + rows, c0:c0 + cols].astype(float)
+    s = float(mk.pixel_size)
+    th = float(np.asarray(mk.pose.theta))
+    dx, dy = xx - float(np.asarray(mk.pose.x)), yy - float(np.asarray(mk.pose.y))
+    u = (np.cos(th) * dx + np.sin(th) * dy) * s
+    v = (-np.sin(th) * dx + np.cos(th) * dy) * s
+    reach = code.module_size / 2 + margin_px * s
+    out = np.zeros((rows, cols), bool)
+    for bu, bv in code.id_bit_centres():
+        out |= (np.abs(u - bu) <= reach) & (np.abs(v - bv) <= reach)
+    return out
+
+
+def _next_pow2(n: int) -> int:
+    return 1 << max(0, (int(n) - 1).bit_length())
+
+
+def refine(
+    image,
+    markers: Sequence[Marker],
+    camera: Camera,
+    *,
+    fit_psf: bool = True,
+    max_steps: int = 50,
+    rtol: float = 1e-5,
+    atol: float = 1e-5,
+    throw: bool = False,
+) -> list[Marker]:
+    """Maximum-likelihood refinement of markers' poses against the differentiable renderer.
+
+    For each marker with ``status == "ok"``, Levenberg–Marquardt (``optx.LevenbergMarquardt``)
+    fits x, y (px), θ (rad) and the pixel size (physical units per px), with the background,
+    contrast (DN) and — when ``fit_psf`` — the PSF σ (px) as nuisance parameters, minimising
+    Σ ((image − model)/std)² over a square crop around the marker (the code's bounding size at
+    its angle + a PSF margin, the same static size for every marker of a batch). The model is
+    rendered on the crop only. Pixels of other markers' codes inside the crop get zero weight;
+    so do the ID-bit modules of a marker whose ID is unknown (``id = −1``). All markers with the
+    same N and period (any ID or polarity) are fitted in one compiled, vmapped solve (batch
+    padded to a power of two, so the compilation is reused for other images).
+
+    Parameters
+    ----------
+    image : 2-D image (DN), ``camera.shape``.
+    markers : measured markers (e.g. from :func:`hpjax.detect`); their pose, pixel size, N,
+        period, ID and polarity give the model and the starting point.
+    camera : the noise model — ``read_noise`` (DN), and shot noise when ``gain`` (electrons/DN)
+        is set: std² = read² + signal/gain (+1/12 DN² when ``bits`` is set), with the signal of
+        the start model (fixed weights); unit weights when the camera has no noise — and the
+        starting values of the nuisance parameters: ``psf_sigma`` (px); ``background`` and
+        ``contrast`` (DN) are used only if the linear least-squares start from the crop fails.
+        ``quadrature`` is the model's pixel-integration order; ``full_well`` clips the model.
+    fit_psf : fit the PSF σ (else it stays at ``camera.psf_sigma``).
+    max_steps : LM step limit.
+    rtol, atol : optimistix's Cauchy termination tolerances, on the scaled parameters
+        (px-like) and on each normalised residual, floored at 10·√ε of the image dtype
+        (1.5e-7 in float64, 3.5e-3 in float32). The default 1e-5 stops about one Gauss–Newton
+        step after the pose is fixed to ≈ 1e-9 px; much smaller values (1e-10) ask for changes
+        below the float64 resolution of χ² on a noisy image, where LM's trust-region test only
+        sees rounding, so a converged fit then idles for 10–30 more steps (measured) before it
+        is allowed to terminate, without changing the result by more than 1e-9 px.
+    throw : raise ``RuntimeError`` (host side, after the whole batch ran) when a fit ended
+        with "max-steps", "non-finite", "failed" or "moved-too-far".
+
+    Returns
+    -------
+    New :class:`Marker` objects, in the input order (``dataclasses.replace``): refined ``pose``
+    and ``pixel_size``, and ``quality`` entries ``refine_status`` ("converged", "max-steps" —
+    the last LM iterate is kept; "non-finite", "failed", "moved-too-far" (a corner moved more
+    than 1 px) — the start pose is kept; "border" — the code is not fully inside the image,
+    pose unchanged), ``refine_steps``, ``refine_chi2`` (reduced χ²; the residual variance in DN²
+    when the camera has no noise), ``refine_moved`` (px, largest corner displacement),
+    ``background``, ``contrast`` (DN), ``psf_sigma`` (px), and ``refine_std_x``, ``refine_std_y``
+    (px), ``refine_std_theta`` (rad), ``refine_std_pixel_size`` (Gauss–Newton standard errors).
+    ``Marker.status`` is not changed; markers whose status is not "ok" pass through unchanged.
+    """
+    img = jnp.asarray(image)
+    if img.ndim != 2:
+        raise ValueError(f"refine expects a 2-D image, got shape {img.shape}")
+    if not jnp.issubdtype(img.dtype, jnp.floating):
+        img = img.astype(jnp.result_type(float))
+    if tuple(img.shape) != tuple(camera.shape):
+        raise ValueError(f"image shape {img.shape} differs from camera.shape {camera.shape}")
+    if int(max_steps) < 1:
+        raise ValueError(f"max_steps must be ≥ 1, got {max_steps}")
+    markers = list(markers)
+    for mk in markers:
+        if not isinstance(mk, Marker):
+            raise ValueError(f"refine expects Marker objects, got {type(mk).__name__}")
+    rows, cols = img.shape
+    dtype = img.dtype
+    floor = 10 * math.sqrt(float(jnp.finfo(dtype).eps))  # 1.5e-7 (float64), 3.5e-3 (float32)
+    rtol, atol = max(float(rtol), floor), max(float(atol), floor)
+    sigma0 = float(np.asarray(camera.psf_sigma))
+    read = float(np.asarray(camera.read_noise))
+    if camera.gain is not None:
+        noise = "shot"
+    else:
+        noise = "read" if read > 0 else "none"
+    sigma_cap = SIGMA_HEADROOM * sigma0 if fit_psf else sigma0
+    margin = math.ceil(3 * sigma_cap + 1.5)  # px around the code's bounding box
+    fp_margin = 3 * sigma0 + 1  # px: blurred code edge
+
+    out: list[Marker] = list(markers)
+    todo = [i for i, mk in enumerate(markers) if mk.status == STATUS_OK]
+    for i in todo:
+        mk = markers[i]
+        if mk.polarity not in ("bright", "dark"):
+            raise ValueError(f"marker {mk.id}: polarity must be 'bright' or 'dark'")
+        if not _finite_pose(mk):
+            out[i] = _with_status(mk, "non-finite")
+    todo = [i for i in todo if _finite_pose(markers[i])]
+
+    groups: dict[tuple, list[int]] = {}
+    for i in todo:
+        mk = markers[i]
+        groups.setdefault((int(mk.n_modules), float(mk.period)), []).append(i)
+
+    failures = []
+    for (n_modules, period), idx in groups.items():
+        code = HPCode(n_modules, period, 0)
+        width = 0.0
+        for i in idx:
+            mk = markers[i]
+            th = float(np.asarray(mk.pose.theta))
+            side = code.size / float(mk.pixel_size)
+            width = max(width, side * (abs(math.cos(th)) + abs(math.sin(th))))
+        size = 4 * math.ceil((width + 2 * margin) / 4)
+        crop = (min(size, rows), min(size, cols))
+        s_max = 1.05 * max(float(markers[i].pixel_size) for i in idx)
+        hs = (window_half_width(code, s_max, sigma_cap),)
+
+        fit, offsets = [], []
+        for i in idx:
+            mk = markers[i]
+            x, y = float(np.asarray(mk.pose.x)), float(np.asarray(mk.pose.y))
+            r0 = int(np.clip(round(y - crop[0] / 2), 0, rows - crop[0]))
+            c0 = int(np.clip(round(x - crop[1] / 2), 0, cols - crop[1]))
+            corners = np.asarray(_corners(x, y, float(np.asarray(mk.pose.theta)),
+                                          float(mk.pixel_size), code.size / 2))
+            lo, hi = corners.min(axis=0) - fp_margin, corners.max(axis=0) + fp_margin
+            inside = (lo[0] >= c0 - 0.5 and hi[0] <= c0 + crop[1] - 0.5
+                      and lo[1] >= r0 - 0.5 and hi[1] <= r0 + crop[0] - 0.5)
+            if not inside:
+                out[i] = _with_status(mk, "border")
+                continue
+            fit.append(i)
+            offsets.append((r0, c0))
+        if not fit:
+            continue
+
+        n = len(fit)
+        b = _next_pow2(n)
+        pad = list(range(n)) + [0] * (b - n)
+        masks, grids = [], []
+        for j, i in enumerate(fit):
+            mk = markers[i]
+            r0, c0 = offsets[j]
+            m = np.ones(crop, bool)
+            for k, other in enumerate(markers):
+                if k != i and _finite_pose(other):
+                    m &= ~_footprint_mask(crop[0], crop[1], r0, c0, other, fp_margin)
+            if mk.id < 0:
+                m &= ~_id_mask(crop[0], crop[1], r0, c0, mk, fp_margin)
+            masks.append(m)
+            grids.append(HPCode(n_modules, period, max(mk.id, 0)).modules)
+        n_par = 7 if fit_psf else 6
+        cfg = _Config(
+            n_modules=n_modules, period=period, crop=crop, hs=hs,
+            chunk=chunk_size(crop[0] * crop[1], camera.quadrature, hs, (n_par + 1) * b),
+            quadrature=camera.quadrature, noise=noise, fit_psf=bool(fit_psf),
+            max_steps=int(max_steps), rtol=rtol, atol=atol)
+        mks = [markers[fit[j]] for j in pad]
+        poses0 = jnp.asarray([[float(np.asarray(v)) for v in (m.pose.x, m.pose.y, m.pose.theta)]
+                              for m in mks], dtype)
+        s0 = jnp.asarray([float(m.pixel_size) for m in mks], dtype)
+        signs = jnp.asarray([1.0 if m.polarity == "bright" else -1.0 for m in mks], dtype)
+        res = _fit_batch(img, jnp.asarray([offsets[j] for j in pad], jnp.int32), poses0, s0, signs,
+                         jnp.asarray(np.stack([grids[j] for j in pad]), dtype),
+                         jnp.asarray(np.stack([masks[j] for j in pad]), dtype), camera, cfg)
+        values, steps, status, chi2, moved, std = (np.asarray(a) for a in res)
+        for j, i in enumerate(fit):
+            mk = markers[i]
+            name = REFINE_STATUS[int(status[j])]
+            x, y, th, s, bg, ct, sig = (float(v) for v in values[j])
+            quality = dict(mk.quality)
+            quality.update(
+                refine_status=name, refine_steps=int(steps[j]), refine_chi2=float(chi2[j]),
+                refine_moved=float(moved[j]), background=bg, contrast=ct, psf_sigma=sig,
+                refine_std_x=float(std[j, 0]), refine_std_y=float(std[j, 1]),
+                refine_std_theta=float(std[j, 2]), refine_std_pixel_size=float(std[j, 3]))
+            pose = Pose(x, y, float(wrap_angle(th))) if name in ("converged", "max-steps") \
+                else mk.pose
+            size_px = s if name in ("converged", "max-steps") else mk.pixel_size
+            out[i] = dataclasses.replace(mk, pose=pose, pixel_size=size_px, quality=quality)
+            if name != "converged":
+                failures.append(f"marker {mk.id}: {name}")
+    if throw and failures:
+        raise RuntimeError("refine: " + "; ".join(failures))
+    return out
+
+
+def _with_status(mk: Marker, name: str) -> Marker:
+    quality = dict(mk.quality)
+    quality["refine_status"] = name
+    quality["refine_steps"] = 0
+    return dataclasses.replace(mk, quality=quality)

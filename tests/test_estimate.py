@@ -1,0 +1,167 @@
+"""The fine phase estimator on rendered snapshots with known truth."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import hpjax
+from hpjax import Camera, HPCode, Pose, estimate, render
+from hpjax.estimate import STATUS_NAMES, EstimatorConfig
+
+S = 128
+
+
+def _batch(code, n, *, seed=0, psf=1.0, spread=3.0, size=S):
+    cam = Camera((size, size), pixel_size=1.0, psf_sigma=psf)
+    rng = np.random.default_rng(seed)
+    xs = size / 2 + rng.uniform(-spread, spread, n)
+    ys = size / 2 + rng.uniform(-spread, spread, n)
+    th = rng.uniform(-np.pi, np.pi, n)
+    imgs = render(code, Pose(jnp.asarray(xs), jnp.asarray(ys), jnp.asarray(th)), cam)
+    rough = Pose(xs + rng.normal(0, 0.3, n), ys + rng.normal(0, 0.3, n),
+                 th + rng.normal(0, 0.01, n))
+    return imgs, rough, (xs, ys, th)
+
+
+def _errors(est, truth, period):
+    xs, ys, th = truth
+    dx = np.asarray(est.pose.x) - xs
+    dy = np.asarray(est.pose.y) - ys
+    dth = np.angle(np.exp(1j * (np.asarray(est.pose.theta) - th)))
+    dp = np.asarray(est.pixel_period) / period - 1
+    return dx, dy, dth, dp
+
+
+@pytest.fixture(scope="module")
+def ideal():
+    code = HPCode(33, 4.0, marker_id=5)
+    imgs, rough, truth = _batch(code, 12)
+    return code, imgs, rough, truth
+
+
+def test_ideal_accuracy(ideal):
+    """Ideal images: measured ≈ 1e-6 px; the acceptance bar is 1e-4 px std, 3e-4 px max."""
+    code, imgs, rough, truth = ideal
+    est = estimate(imgs, rough, np.full(12, 4.0 * 1.04), n_modules=code.n_modules)
+    assert np.all(np.asarray(est.status) == 0)
+    dx, dy, dth, dp = _errors(est, truth, 4.0)
+    assert np.std(dx) < 2e-5 and np.std(dy) < 2e-5
+    assert np.max(np.abs(dx)) < 6e-5 and np.max(np.abs(dy)) < 6e-5
+    assert np.std(dth) < 1e-6
+    assert np.max(np.abs(dp)) < 5e-5
+
+
+@pytest.mark.parametrize("marker_id", [0, 511])
+def test_asymmetric_content_does_not_bias(marker_id):
+    """Removed ID dots break the code's symmetry; the symmetric passes remove that bias."""
+    code = HPCode(33, 4.0, marker_id)
+    imgs, rough, truth = _batch(code, 4, seed=3)
+    dx, dy, *_ = _errors(estimate(imgs, rough, np.full(4, 4.0), n_modules=33), truth, 4.0)
+    one_pass = estimate(imgs, rough, np.full(4, 4.0), n_modules=33,
+                        config=EstimatorConfig(symmetric_passes=0))
+    dx1, dy1, *_ = _errors(one_pass, truth, 4.0)
+    assert np.max(np.abs(np.r_[dx, dy])) < 3e-5
+    if marker_id:
+        assert np.max(np.abs(np.r_[dx1, dy1])) > 3 * np.max(np.abs(np.r_[dx, dy]))
+
+
+def test_period_range():
+    """Pixel periods from 4 px to S/4 px are measured (S = 128 here)."""
+    for period, tol in ((4.0, 1e-4), (32.0, 1e-4)):
+        code = HPCode(33, period)
+        imgs, rough, truth = _batch(code, 2, seed=1)
+        est = estimate(imgs, rough, np.full(2, period * 0.9), n_modules=33)
+        dx, dy, dth, dp = _errors(est, truth, period)
+        assert np.all(np.asarray(est.status) == 0), period
+        assert np.max(np.abs(np.r_[dx, dy])) < tol, (period, dx, dy)
+
+
+def test_polarity_and_odd_centre():
+    """Dark dots and N = 4k+3 (a gap at the centre) refer to the same centre."""
+    for n in (33, 31):
+        code = HPCode(n, 4.0)
+        imgs, rough, truth = _batch(code, 2, seed=2)
+        bright = estimate(imgs, rough, np.full(2, 4.0), n_modules=n)
+        dark = estimate(1.0 - imgs, rough, np.full(2, 4.0), n_modules=n, polarity="dark")
+        for est in (bright, dark):
+            dx, dy, *_ = _errors(est, truth, 4.0)
+            assert np.max(np.abs(np.r_[dx, dy])) < 5e-5
+
+
+def test_per_direction_figures(ideal):
+    code, imgs, rough, truth = ideal
+    est = estimate(imgs[:2], Pose(rough.x[:2], rough.y[:2], rough.theta[:2]), np.full(2, 4.0),
+                   n_modules=33)
+    for name in ("period_u", "period_v"):
+        np.testing.assert_allclose(np.asarray(getattr(est, name)), 4.0, rtol=1e-4)
+    for name in ("theta_u", "theta_v"):
+        np.testing.assert_allclose(np.angle(np.exp(1j * (np.asarray(getattr(est, name))
+                                                         - truth[2][:2]))), 0, atol=1e-5)
+    assert np.all(np.abs(np.asarray(est.non_orthogonality)) < 1e-5)
+    assert np.all(np.asarray(est.peak_power) > 0.05)
+    assert np.all(np.asarray(est.residual_rms) < 0.05)
+
+
+def test_vmap_equals_single_and_jit(ideal):
+    code, imgs, rough, truth = ideal
+    r = Pose(rough.x[:2], rough.y[:2], rough.theta[:2])
+    batch = estimate(imgs[:2], r, np.full(2, 4.0), n_modules=33)
+    one = estimate(imgs[1], Pose(rough.x[1], rough.y[1], rough.theta[1]), 4.0, n_modules=33)
+    np.testing.assert_allclose(float(one.pose.x), float(batch.pose.x[1]), atol=1e-9)
+    np.testing.assert_allclose(float(one.pose.theta), float(batch.pose.theta[1]), atol=1e-11)
+    looped = jax.vmap(lambda im, x, y, t: estimate(im, Pose(x, y, t), 4.0, n_modules=33).pose.x)
+    np.testing.assert_allclose(np.asarray(looped(imgs[:2], r.x, r.y, r.theta)),
+                               np.asarray(batch.pose.x), atol=1e-9)
+
+
+def test_gradient_wrt_pixels_matches_finite_differences(ideal):
+    """Forward (jvp) and reverse (vjp) derivatives of the pose w.r.t. the pixels agree with
+    central finite differences."""
+    code, imgs, rough, truth = ideal
+    img = imgs[0]
+    r = Pose(rough.x[0], rough.y[0], rough.theta[0])
+
+    def f(im):
+        e = estimate(im, r, 4.0, n_modules=33)
+        return jnp.stack([e.pose.x, e.pose.y, e.pose.theta, e.pixel_period])
+
+    direction = jax.random.normal(jax.random.key(0), img.shape, img.dtype) * 1e-2
+    eps = 1e-3
+    fd = (f(img + eps * direction) - f(img - eps * direction)) / (2 * eps)
+    _, tangent = jax.jvp(f, (img,), (direction,))
+    np.testing.assert_allclose(np.asarray(tangent), np.asarray(fd), rtol=1e-4, atol=1e-9)
+    grad_x = jax.grad(lambda im: f(im)[0])(img)
+    assert np.all(np.isfinite(np.asarray(grad_x)))
+    np.testing.assert_allclose(float(jnp.vdot(grad_x, direction)), float(fd[0]), rtol=1e-4,
+                               atol=1e-9)
+
+
+def test_float32(ideal):
+    """float32 snapshots give float32 poses within ≈ 2e-5 px (documented figure)."""
+    code, imgs, rough, truth = ideal
+    est = estimate(imgs[:4].astype(jnp.float32),
+                   Pose(rough.x[:4], rough.y[:4], rough.theta[:4]), np.full(4, 4.0),
+                   n_modules=33)
+    assert est.pose.x.dtype == jnp.float32
+    dx, dy, *_ = _errors(est, tuple(t[:4] for t in truth), 4.0)
+    assert np.max(np.abs(np.r_[dx, dy])) < 1e-4
+
+
+def test_bad_elements_get_a_status_not_an_exception(ideal):
+    code, imgs, rough, truth = ideal
+    bad = jnp.stack([imgs[0], jnp.zeros_like(imgs[0]), imgs[1].at[3, 3].set(jnp.nan),
+                     jax.random.normal(jax.random.key(1), imgs[0].shape)])
+    est = estimate(bad, Pose(rough.x[:4], rough.y[:4], rough.theta[:4]), np.full(4, 4.0),
+                   n_modules=33)
+    status = [STATUS_NAMES[int(s)] for s in np.asarray(est.status)]
+    assert status[0] == "ok"
+    assert status[1] != "ok" and status[2] == "non-finite" and status[3] != "ok"
+
+
+def test_input_validation():
+    with pytest.raises(ValueError, match="snapshots"):
+        estimate(np.zeros((8, 9)), Pose(4.0, 4.0, 0.0), 4.0)
+    with pytest.raises(ValueError, match="polarity"):
+        estimate(np.zeros((16, 16)), Pose(8.0, 8.0, 0.0), 4.0, polarity="grey")
+    assert hpjax.EstimatorConfig is EstimatorConfig
