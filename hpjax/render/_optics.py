@@ -88,8 +88,8 @@ def code_coverage(code: HPCode, pose, pixel_size, psf_sigma, px, py, order: int,
         local = padded[(row0 + pad)[:, None, None] + offs[None, :, None],
                        (col0 + pad)[:, None, None] + offs[None, None, :]]
     edges = jnp.arange(k + 1, dtype=dtype)
-    wa = _axis_weights(a, (col0.astype(dtype)[:, None] + edges)[:, None, :], sigma_m)
-    wb = _axis_weights(b, (row0.astype(dtype)[:, None] + edges)[:, None, :], sigma_m)
+    wa = _axis_weights(a, (col0.astype(dtype)[:, None] + edges[None, :])[:, None, :], sigma_m)
+    wb = _axis_weights(b, (row0.astype(dtype)[:, None] + edges[None, :])[:, None, :], sigma_m)
     rows = jnp.einsum("prc,psc->psr", local, wa)
     per_node = jnp.sum(rows * wb, axis=-1)
     return per_node @ wq

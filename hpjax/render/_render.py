@@ -74,6 +74,8 @@ def render(
     (``jax.grad`` and ``jax.jacfwd``); jit-compiled; usable under ``jax.vmap``.
     """
     codes, poses = _as_lists(code, pose)
+    # arrays, not Python floats: filter_jit would treat floats as static (one compile per pose)
+    poses = [Pose(jnp.asarray(p.x), jnp.asarray(p.y), jnp.asarray(p.theta)) for p in poses]
     hs = tuple(window_half_width(c, camera.pixel_size, camera.psf_sigma) for c in codes)
     chunk = _chunk_size(int(np.prod(camera.shape)), camera.quadrature, hs)
     batch = {np.ndim(p.x) for p in poses} | {np.ndim(p.y) for p in poses}
@@ -86,6 +88,8 @@ def render(
         key = jax.random.split(key, size)
     poses = [Pose(jnp.asarray(p.x), jnp.asarray(p.y), jnp.broadcast_to(p.theta, (size,)))
              for p in poses]
+    # vmap multiplies every per-chunk intermediate by the batch size: keep within the budget
+    chunk = max(64, chunk // size)
     return jax.vmap(lambda ps, k: _render_one(codes, ps, camera, k, hs, chunk))(poses, key)
 
 

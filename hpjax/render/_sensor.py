@@ -31,7 +31,10 @@ def expose(signal, camera, key=None):
                 x = jax.random.poisson(k_shot, electrons).astype(x.dtype) / camera.gain
             else:
                 z = jax.random.normal(k_shot, x.shape, x.dtype)
-                x = x + jnp.sqrt(electrons) / camera.gain * z
+                # double where: sqrt'(0) = inf would turn the gradient of dark pixels into NaN
+                lit = electrons > 0
+                std = jnp.where(lit, jnp.sqrt(jnp.where(lit, electrons, 1.0)), 0.0)
+                x = x + std / camera.gain * z
         z = jax.random.normal(k_read, x.shape, x.dtype)
         x = x + camera.read_noise * z
     if camera.full_well is not None:
