@@ -1,0 +1,1 @@
+"""Studies that reproduce and extend the published HP-code results (``hpjax study NAME``)."""
