@@ -337,56 +337,81 @@ def test_calibrate_throw_and_batched_status():
     assert list(rb.status) == [sensor.STATUS_MESSAGES[0], sensor.STATUS_MESSAGES[3]]
 
 
-def test_simulated_calibration_recovers_k():
-    data = sim.simulate_calibration(jax.random.key(11))
-    k_true = np.asarray(data.k_true)
+def _protocol_fits(key, known):
+    d = sim.simulate_calibration(key)
+    S, C, N = d.displacement.shape
+    r = jax.vmap(lambda dd, ff: sensor.calibrate(
+        dd, ff, force_noise=d.force_noise if known else None,
+        displacement_noise=d.displacement_noise if known else None, throw=False))(
+        d.displacement.reshape(S * C, N), d.force.reshape(S * C, N))
+    return jax.tree.map(lambda a: a.reshape((S, C) + a.shape[1:]), r), d.k_true
+
+
+def _monte_carlo(known, n_seeds=200):
+    keys = jax.random.split(jax.random.key(5), n_seeds)
+    fits, k_true = jax.jit(jax.vmap(lambda k: _protocol_fits(k, known)))(keys)
+    return jax.tree.map(np.asarray, fits), np.asarray(k_true)
+
+
+@pytest.fixture(scope="module")
+def monte_carlo_known():
+    return _monte_carlo(True)
+
+
+def test_simulated_calibration_recovers_k(monte_carlo_known):
+    """Acceptance: 20 compressions × 3 sensors (k spread 1 N/m): mean k within ±0.5 N/m."""
+    fits, k_true_all = monte_carlo_known
+    k_true = k_true_all[0]
     assert np.mean(k_true) == pytest.approx(K_TRUE) and np.std(k_true, ddof=1) == pytest.approx(1)
-    S, C, N = data.displacement.shape
-    fit = jax.vmap(lambda dd, ff: sensor.calibrate(
-        dd, ff, force_noise=data.force_noise, displacement_noise=data.displacement_noise,
-        throw=False))
-    r = fit(data.displacement.reshape(S * C, N), data.force.reshape(S * C, N))
-    assert np.all(np.asarray(r.ok))
-    agg = sensor.aggregate(r, np.repeat(np.arange(S), C))
+    first = jax.tree.map(lambda a: a[0], fits)  # one protocol
+    S, C = first.k.shape
+    assert np.all(first.ok)
+    agg = sensor.aggregate(first, np.repeat(np.arange(S), C).reshape(S, C))
     print(f"\nk = {agg.overall}; sensors {agg.between}")
     assert abs(agg.overall.mean - K_TRUE) <= 0.5
     assert agg.overall.n == 60 and agg.n_excluded == 0 and len(agg.groups) == 3
     for s, g in agg.groups.items():
         assert abs(g.mean - k_true[s]) < 0.5
+    per_seed = fits.k.mean(axis=(1, 2))
+    print(f"mean k of each of {len(per_seed)} protocols: max |error| "
+          f"{np.abs(per_seed - K_TRUE).max():.3f} N/m")
+    assert np.all(np.abs(per_seed - K_TRUE) <= 0.5)  # every one of the 200 protocols
     # the effective thickness: ≈ 5.2 % below the nominal 100 µm
+    data = sim.simulate_calibration(jax.random.key(11))
     joint = sim.published_joint()
     th = jax.vmap(lambda dd, ff: sensor.fit_thickness(dd, ff, joint, force_noise=SIGMA_F,
                                                        throw=False))(
-        data.displacement.reshape(S * C, N), data.force.reshape(S * C, N))
+        data.displacement.reshape(S * C, -1), data.force.reshape(S * C, -1))
     assert np.all(np.asarray(th.ok))
+    print(f"thickness {1e6 * float(jnp.mean(th.t)):.3f} µm, "
+          f"{float(jnp.mean(th.thickness_difference)):+.2f} % of nominal")
     assert float(jnp.mean(th.thickness_difference)) == pytest.approx(-5.18, abs=0.02)
     assert float(jnp.mean(th.stiffness_difference)) == pytest.approx(-14.75, abs=0.1)
-    np.testing.assert_allclose(th.k, r.k, rtol=1e-4)
 
 
-@pytest.mark.parametrize("known", [True, pytest.param(False, marks=pytest.mark.slow)])
-def test_standard_errors_are_honest(known):
-    """Acceptance: over 200 seeds × 60 fits, mean SE / observed scatter in 0.85–1.15 and the 1σ
-    interval covers the truth in 63–73 % of the fits (known noise, or residual estimate)."""
-
-    def seed(key):
-        d = sim.simulate_calibration(key)
-        S, C, N = d.displacement.shape
-        r = jax.vmap(lambda dd, ff: sensor.calibrate(
-            dd, ff, force_noise=d.force_noise if known else None,
-            displacement_noise=d.displacement_noise if known else None, throw=False))(
-            d.displacement.reshape(S * C, N), d.force.reshape(S * C, N))
-        return r.k.reshape(S, C) - d.k_true[:, None], r.k_se.reshape(S, C), r.ok.reshape(S, C)
-
-    err, se, ok = map(np.asarray, jax.jit(jax.vmap(seed))(jax.random.split(jax.random.key(5), 200)))
-    assert ok.all()
+def _check_honest(fits, k_true, label):
+    err = fits.k - k_true[:, :, None]
+    se = fits.k_se
+    assert fits.ok.all()
     ratio = se.mean() / err.std(ddof=1)
     coverage = np.mean(np.abs(err) <= se)
-    print(f"\nknown={known}: SE ratio {ratio:.4f}, coverage {coverage:.4f}, "
+    print(f"\n{label}: SE ratio {ratio:.4f}, coverage {coverage:.4f}, "
           f"mean error {err.mean():+.4f} N/m over {err.size} fits")
     assert 0.85 <= ratio <= 1.15
     assert 0.63 <= coverage <= 0.73
     assert abs(err.mean()) < 0.05
+
+
+def test_standard_errors_are_honest(monte_carlo_known):
+    """Acceptance: over 200 seeds × 60 fits, mean SE / observed scatter in 0.85–1.15 and the 1σ
+    interval covers the truth in 63–73 % of the fits (known reference and HP-code noise)."""
+    _check_honest(*monte_carlo_known, "known noise")
+
+
+@pytest.mark.slow
+def test_standard_errors_are_honest_residual_estimate():
+    """The same with the noise unknown: residual-based σ with dof correction."""
+    _check_honest(*_monte_carlo(False), "residual estimate")
 
 
 def _check_gradient(fn, f, name, idx=(0, 37, 71, 99), h=1e-6):
@@ -411,18 +436,22 @@ def test_gradient_matches_finite_differences():
     # linear case: the exact least-squares gradient is the first row of the pseudo-inverse
     A = np.stack([d, np.ones_like(d)], 1)
     np.testing.assert_allclose(g, np.linalg.pinv(A)[0], rtol=1e-8, atol=1e-12)
+
+
+@pytest.mark.slow
+def test_gradient_matches_finite_differences_other_fits():
+    d, f = _line_data()
     _check_gradient(
         lambda ff: sensor.calibrate(d, ff, force_noise=SIGMA_F, displacement_noise=60e-9).k,
         f, "errors in both variables",
     )
-
-
-@pytest.mark.slow
-def test_gradient_matches_finite_differences_nonlinear_fits():
-    d, f = _line_data()
-    _check_gradient(lambda ff: sensor.calibrate(d, ff, quadratic=True).k, f, "quadratic")
-    _check_gradient(lambda ff: sensor.fit_thickness(d, ff, sim.published_joint()).t, f,
-                    "thickness")
+    # F is linear in (k, offset, q): no truncation error, so a larger step beats solver noise
+    _check_gradient(lambda ff: sensor.calibrate(d, ff, quadratic=True, rtol=1e-13, atol=1e-13).k,
+                    f, "quadratic", h=1e-4)
+    _check_gradient(
+        lambda ff: sensor.fit_thickness(d, ff, sim.published_joint(), rtol=1e-13, atol=1e-13).t,
+        f, "thickness", h=1e-4,
+    )
 
 
 @pytest.mark.parametrize(

@@ -50,12 +50,12 @@ class _FitStatus(eqx.Module):
     moved: Bool[Array, "*batch"]
 
     @property
-    def converged(self) -> Bool[Array, "*batch"]:
+    def converged(self) -> Bool[ArrayLike, "*batch"]:
         """The solver met its tolerances (codes 0 and 3)."""
         return (self.status_code == 0) | (self.status_code == 3)
 
     @property
-    def ok(self) -> Bool[Array, "*batch"]:
+    def ok(self) -> Bool[ArrayLike, "*batch"]:
         """Converged and moved from the start (code 0)."""
         return self.status_code == 0
 
@@ -94,7 +94,7 @@ class CalibrationResult(_FitStatus):
     noise_scale: Float[Array, "*batch"]
 
     @property
-    def reduced_chi2(self) -> Float[Array, "*batch"]:
+    def reduced_chi2(self) -> Float[ArrayLike, "*batch"]:
         return self.chi2 / self.dof
 
 
@@ -349,7 +349,10 @@ def calibrate(
         whitens the residuals and the standard errors use it as is; omitted, they use the
         residual estimate √(χ²/(n − p)) (dof-corrected).
     displacement_noise : std of δy (m); needs ``force_noise``. Residuals are then whitened by
-        the effective variance √(σ_F² + (dF/dδy·σ_δ)²) (errors in both variables).
+        the effective variance √(σ_F² + (dF/dδy·σ_δ)²) (errors in both variables, Orear 1982),
+        its slope taken from a first fit whitened by σ_F alone, then refitted (one iteration:
+        the weights barely depend on the parameters, and fixed weights keep the LM problem a
+        plain linear least squares, which converges cleanly).
     quadratic : also fit a small nonlinearity q (N/m²).
     k0, offset0 : start; default the null model k = 0, offset = 0 (the fit must leave it).
     backend : ``"optimistix"`` (default) or ``"jaxopt"`` (optional extra ``hpjax[jaxopt]``).
