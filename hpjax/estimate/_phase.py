@@ -48,6 +48,8 @@ class EstimatorConfig(eqx.Module):
 
     Attributes
     ----------
+    window : apodisation of the snapshot for the frequency passes: "tukey" (radial, flat core,
+        keeps the lever arm for the angle) or "hann".
     bandwidth : σ of the Gaussian band-pass, as a fraction of the fundamental frequency |k|.
     diagonals : also use the diagonal peaks k_u ± k_v (≈ 1.2× instead of 1.4× the CRLB).
     iterations : band-pass re-centring iterations per pass.
@@ -60,18 +62,25 @@ class EstimatorConfig(eqx.Module):
     border_margin : modules excluded along the code border (the ID row and its mirror).
     corner_margin : modules excluded around the 8×8 finder corners (all four, for symmetry).
     taper : width (modules) of the mask's soft edges.
+    symmetric_border, symmetric_corner, symmetric_taper : the same for the symmetric passes'
+        mask (None: as above). Its edges are erf-shaped, so its pixel samples keep the mask's
+        symmetry; border 2 keeps the ID row (and its blur) out.
     min_peak : smallest accepted fraction of the snapshot's AC energy in the fundamental band.
     max_residual : largest accepted weighted rms phase residual of a plane fit (rad).
     """
 
+    window: str = eqx.field(static=True, default="tukey")
     bandwidth: float = eqx.field(static=True, default=0.3)
     diagonals: bool = eqx.field(static=True, default=True)
     iterations: int = eqx.field(static=True, default=2)  # ≥ 1
     passes: int = eqx.field(static=True, default=2)
     symmetric_passes: int = eqx.field(static=True, default=2)
-    border_margin: float = eqx.field(static=True, default=2.0)
-    corner_margin: float = eqx.field(static=True, default=2.0)
-    taper: float = eqx.field(static=True, default=2.0)
+    border_margin: float = eqx.field(static=True, default=1.5)
+    corner_margin: float = eqx.field(static=True, default=1.0)
+    taper: float = eqx.field(static=True, default=1.0)
+    symmetric_border: float | None = eqx.field(static=True, default=2.0)
+    symmetric_corner: float | None = eqx.field(static=True, default=1.0)
+    symmetric_taper: float | None = eqx.field(static=True, default=1.0)
     min_peak: float = eqx.field(static=True, default=1e-3)
     max_residual: float = eqx.field(static=True, default=1.0)
 
@@ -109,7 +118,7 @@ def _smooth_step(t):
     return t * t * (3 - 2 * t)
 
 
-def periodic_area_weight(u, v, n_modules: int, config: EstimatorConfig):
+def periodic_area_weight(u, v, n_modules: int, config: EstimatorConfig, symmetric=False):
     """Soft mask (0…1) of the periodic area at code-frame points (u, v) in module units.
 
     Point-symmetric about the code centre: the code square less a border, less all four 8×8
@@ -119,13 +128,28 @@ def periodic_area_weight(u, v, n_modules: int, config: EstimatorConfig):
     half = n_modules / 2
     # small codes (N < 33) are mostly finders: shrink the margins so some area is left
     shrink = min(1.0, max(0.25, (n_modules - 17) / 16))
-    tw = config.taper * shrink
-    inner = half - config.border_margin * shrink - tw / 2
-    body = _smooth_step((inner - jnp.abs(u)) / tw) * _smooth_step((inner - jnp.abs(v)) / tw)
-    corner_edge = max(half - (FINDER_SIZE + 1) - config.corner_margin * shrink - tw / 2, 1.0)
-    cu = _smooth_step((jnp.abs(u) - corner_edge) / tw)
-    cv = _smooth_step((jnp.abs(v) - corner_edge) / tw)
+    taper, border, corner = config.taper, config.border_margin, config.corner_margin
+    if symmetric:
+        if config.symmetric_taper is not None:
+            taper = config.symmetric_taper
+        if config.symmetric_border is not None:
+            border = config.symmetric_border
+        if config.symmetric_corner is not None:
+            corner = config.symmetric_corner
+    step = _erf_step if symmetric else _smooth_step
+    tw = taper * shrink
+    inner = half - border * shrink - tw / 2
+    body = step((inner - jnp.abs(u)) / tw) * step((inner - jnp.abs(v)) / tw)
+    corner_edge = max(half - (FINDER_SIZE + 1) - corner * shrink - tw / 2, 1.0)
+    cu = step((jnp.abs(u) - corner_edge) / tw)
+    cv = step((jnp.abs(v) - corner_edge) / tw)
     return body * (1 - cu * cv)
+
+
+def _erf_step(t):
+    """Gaussian-smoothed step, 10–90 % over |t| < ½: smooth enough that its pixel samples keep
+    the continuous mask's symmetry (no aliasing of a sharp edge)."""
+    return 0.5 * (1 + jax.scipy.special.erf(1.81 * t))
 
 
 def _disc_weight(x, y, cx, cy, radius, width):
@@ -197,8 +221,13 @@ def _estimate_one(snapshot, rough, pixel_period, sign, n_modules: int, config: E
     fx = jnp.broadcast_to(freqs[None, :], (s, s))
     fy = jnp.broadcast_to(freqs[:, None], (s, s))
 
-    hann = jnp.sin(jnp.pi * (jnp.arange(s, dtype=dtype) + 0.5) / s) ** 2
-    window = hann[:, None] * hann[None, :]
+    if config.window == "hann":
+        hann = jnp.sin(jnp.pi * (jnp.arange(s, dtype=dtype) + 0.5) / s) ** 2
+        window = hann[:, None] * hann[None, :]
+    else:  # radial Tukey: flat core, cosine taper over the outer eighth of the radius
+        r = jnp.sqrt((xs - (s - 1) / 2) ** 2 + (ys - (s - 1) / 2) ** 2) / (s / 2)
+        window = jnp.where(r < 0.875, 1.0, jnp.cos(jnp.clip((r - 0.875) / 0.125, 0, 1)
+                                                    * jnp.pi / 2) ** 2).astype(dtype)
     centred = snapshot - jnp.mean(snapshot)
     spectrum = jnp.fft.fft2((centred * window).astype(cdtype))
     power = jnp.abs(spectrum) ** 2
@@ -228,12 +257,12 @@ def _estimate_one(snapshot, rough, pixel_period, sign, n_modules: int, config: E
             fields, ks, xs, ys, weight_mask
         )
 
-    def mask_for(cx, cy, theta, period):
+    def mask_for(cx, cy, theta, period, symmetric=False):
         m_px = period / 2
         c, sn = jnp.cos(theta), jnp.sin(theta)
         u = (c * (xs - cx) + sn * (ys - cy)) / m_px
         v = (-sn * (xs - cx) + c * (ys - cy)) / m_px
-        return periodic_area_weight(u, v, n_modules, config) * _disc_weight(
+        return periodic_area_weight(u, v, n_modules, config, symmetric) * _disc_weight(
             xs, ys, cx, cy, disc_radius - m_px, m_px
         )
 
@@ -271,10 +300,13 @@ def _estimate_one(snapshot, rough, pixel_period, sign, n_modules: int, config: E
         # centre: the band-passed phases of a symmetric scene are odd about its centre, so the
         # fitted planes vanish exactly there (for any real band-pass). Slopes stay from above.
         cx, cy = carry
-        weight_mask = mask_for(cx, cy, theta, period)
+        weight_mask = mask_for(cx, cy, theta, period, symmetric=True)
         level = jnp.sum(weight_mask * snapshot) / jnp.sum(weight_mask)
         sym_spectrum = jnp.fft.fft2(((snapshot - level) * weight_mask).astype(cdtype))
-        k_fit, gammas, weights, _ = fit_all(sym_spectrum, ks, weight_mask)
+        # the apodisation scales signal and noise alike: weight by |d|²/W² (regularised), not
+        # by |d|² alone, so the tapered edges keep their share of the information
+        fit_weight = weight_mask / (weight_mask**2 + 0.02)
+        k_fit, gammas, weights, _ = fit_all(sym_spectrum, ks, fit_weight)
         # planes re-expressed with the fixed frequencies, at the current centre
         gammas = gammas + (k_fit - ks) @ jnp.stack([cx, cy])
         centre, _, _ = solve_pose(ks, gammas, weights, cx, cy)
