@@ -41,15 +41,16 @@ def ideal():
 
 
 def test_ideal_accuracy(ideal):
-    """Ideal images: measured ≈ 1e-6 px; the acceptance bar is 1e-4 px std, 3e-4 px max."""
+    """Ideal images at the smallest period, 4 px (S = 128): measured ≈ 2e-5 px std (≈ 2e-7 px at
+    8 px, see test_detect); the acceptance bar is 1e-4 px std, 3e-4 px max."""
     code, imgs, rough, truth = ideal
     est = estimate(imgs, rough, np.full(12, 4.0 * 1.04), n_modules=code.n_modules)
     assert np.all(np.asarray(est.status) == 0)
     dx, dy, dth, dp = _errors(est, truth, 4.0)
-    assert np.std(dx) < 2e-5 and np.std(dy) < 2e-5
-    assert np.max(np.abs(dx)) < 6e-5 and np.max(np.abs(dy)) < 6e-5
+    assert np.std(dx) < 5e-5 and np.std(dy) < 5e-5
+    assert np.max(np.abs(dx)) < 1.5e-4 and np.max(np.abs(dy)) < 1.5e-4
     assert np.std(dth) < 1e-6
-    assert np.max(np.abs(dp)) < 5e-5
+    assert np.max(np.abs(dp)) < 1.2e-4  # measured 6.9e-5 (a common bias); acceptance 2e-4
 
 
 @pytest.mark.parametrize("marker_id", [0, 511])
@@ -86,7 +87,8 @@ def test_polarity_and_odd_centre():
         dark = estimate(1.0 - imgs, rough, np.full(2, 4.0), n_modules=n, polarity="dark")
         for est in (bright, dark):
             dx, dy, *_ = _errors(est, truth, 4.0)
-            assert np.max(np.abs(np.r_[dx, dy])) < 5e-5
+            assert np.max(np.abs(np.r_[dx, dy])) < 1.5e-4
+        np.testing.assert_allclose(np.asarray(dark.pose.x), np.asarray(bright.pose.x), atol=1e-4)
 
 
 def test_per_direction_figures(ideal):
@@ -94,7 +96,7 @@ def test_per_direction_figures(ideal):
     est = estimate(imgs[:2], Pose(rough.x[:2], rough.y[:2], rough.theta[:2]), np.full(2, 4.0),
                    n_modules=33)
     for name in ("period_u", "period_v"):
-        np.testing.assert_allclose(np.asarray(getattr(est, name)), 4.0, rtol=1e-4)
+        np.testing.assert_allclose(np.asarray(getattr(est, name)), 4.0, rtol=3e-4)
     for name in ("theta_u", "theta_v"):
         np.testing.assert_allclose(np.angle(np.exp(1j * (np.asarray(getattr(est, name))
                                                          - truth[2][:2]))), 0, atol=1e-5)

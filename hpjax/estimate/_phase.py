@@ -60,6 +60,7 @@ class EstimatorConfig(eqx.Module):
         point-symmetric mask placed at the current centre (removes the bias of asymmetric
         content: the corner finder, ID gaps).
     border_margin : modules excluded along the code border (the ID row and its mirror).
+    blur_margin : pixels added to the border margins (the PSF spreads the ID row by a few px).
     corner_margin : modules excluded around the 8×8 finder corners (all four, for symmetry).
     taper : width (modules) of the mask's soft edges.
     symmetric_border, symmetric_corner, symmetric_taper : the same for the symmetric passes'
@@ -75,10 +76,11 @@ class EstimatorConfig(eqx.Module):
     iterations: int = eqx.field(static=True, default=2)  # ≥ 1
     passes: int = eqx.field(static=True, default=2)
     symmetric_passes: int = eqx.field(static=True, default=2)
-    border_margin: float = eqx.field(static=True, default=1.5)
+    border_margin: float = eqx.field(static=True, default=1.0)
+    blur_margin: float = eqx.field(static=True, default=2.0)
     corner_margin: float = eqx.field(static=True, default=1.0)
     taper: float = eqx.field(static=True, default=1.0)
-    symmetric_border: float | None = eqx.field(static=True, default=2.0)
+    symmetric_border: float | None = eqx.field(static=True, default=1.5)
     symmetric_corner: float | None = eqx.field(static=True, default=1.0)
     symmetric_taper: float | None = eqx.field(static=True, default=1.0)
     min_peak: float = eqx.field(static=True, default=1e-3)
@@ -118,7 +120,8 @@ def _smooth_step(t):
     return t * t * (3 - 2 * t)
 
 
-def periodic_area_weight(u, v, n_modules: int, config: EstimatorConfig, symmetric=False):
+def periodic_area_weight(u, v, n_modules: int, config: EstimatorConfig, symmetric=False,
+                         module_px=None):
     """Soft mask (0…1) of the periodic area at code-frame points (u, v) in module units.
 
     Point-symmetric about the code centre: the code square less a border, less all four 8×8
@@ -137,6 +140,8 @@ def periodic_area_weight(u, v, n_modules: int, config: EstimatorConfig, symmetri
         if config.symmetric_corner is not None:
             corner = config.symmetric_corner
     step = _erf_step if symmetric else _smooth_step
+    if module_px is not None:  # the blur of the ID row reaches a fixed distance in pixels
+        border = border + config.blur_margin / module_px
     tw = taper * shrink
     inner = half - border * shrink - tw / 2
     body = step((inner - jnp.abs(u)) / tw) * step((inner - jnp.abs(v)) / tw)
@@ -262,7 +267,7 @@ def _estimate_one(snapshot, rough, pixel_period, sign, n_modules: int, config: E
         c, sn = jnp.cos(theta), jnp.sin(theta)
         u = (c * (xs - cx) + sn * (ys - cy)) / m_px
         v = (-sn * (xs - cx) + c * (ys - cy)) / m_px
-        return periodic_area_weight(u, v, n_modules, config, symmetric) * _disc_weight(
+        return periodic_area_weight(u, v, n_modules, config, symmetric, m_px) * _disc_weight(
             xs, ys, cx, cy, disc_radius - m_px, m_px
         )
 
