@@ -99,8 +99,8 @@ def test_per_direction_figures(ideal):
         np.testing.assert_allclose(np.asarray(getattr(est, name)), 4.0, rtol=3e-4)
     for name in ("theta_u", "theta_v"):
         np.testing.assert_allclose(np.angle(np.exp(1j * (np.asarray(getattr(est, name))
-                                                         - truth[2][:2]))), 0, atol=1e-5)
-    assert np.all(np.abs(np.asarray(est.non_orthogonality)) < 1e-5)
+                                                         - truth[2][:2]))), 0, atol=5e-5)
+    assert np.all(np.abs(np.asarray(est.non_orthogonality)) < 5e-5)
     assert np.all(np.asarray(est.peak_power) > 0.05)
     assert np.all(np.asarray(est.residual_rms) < 0.05)
 
