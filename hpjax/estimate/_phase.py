@@ -61,6 +61,7 @@ class EstimatorConfig(eqx.Module):
         content: the corner finder, ID gaps).
     border_margin : modules excluded along the code border (the ID row and its mirror).
     blur_margin : pixels added to the border margins (the PSF spreads the ID row by a few px).
+    id_margin : extra modules excluded on the ID-row side only, in the frequency passes.
     corner_margin : modules excluded around the 8×8 finder corners (all four, for symmetry).
     taper : width (modules) of the mask's soft edges.
     symmetric_border, symmetric_corner, symmetric_taper : the same for the symmetric passes'
@@ -78,6 +79,7 @@ class EstimatorConfig(eqx.Module):
     symmetric_passes: int = eqx.field(static=True, default=2)
     border_margin: float = eqx.field(static=True, default=1.0)
     blur_margin: float = eqx.field(static=True, default=2.0)
+    id_margin: float = eqx.field(static=True, default=1.5)
     corner_margin: float = eqx.field(static=True, default=1.0)
     taper: float = eqx.field(static=True, default=1.0)
     symmetric_border: float | None = eqx.field(static=True, default=1.5)
@@ -145,6 +147,8 @@ def periodic_area_weight(u, v, n_modules: int, config: EstimatorConfig, symmetri
     tw = taper * shrink
     inner = half - border * shrink - tw / 2
     body = step((inner - jnp.abs(u)) / tw) * step((inner - jnp.abs(v)) / tw)
+    if not symmetric and config.id_margin:  # the ID row (v < 0) only: slopes need no symmetry
+        body = body * step((inner - config.id_margin + v) / tw)
     corner_edge = max(half - (FINDER_SIZE + 1) - corner * shrink - tw / 2, 1.0)
     cu = step((jnp.abs(u) - corner_edge) / tw)
     cv = step((jnp.abs(v) - corner_edge) / tw)
