@@ -5,7 +5,7 @@ as nuisance parameters, by Levenberg–Marquardt (optimistix) on a square crop o
 the marker: residuals ``(image − model)/std`` with the model rendered by the same forward model as
 :func:`hpjax.render` (:func:`hpjax.bounds.noise_free_image`). For Gaussian noise this is the
 maximum-likelihood estimate, which reaches the Cramér–Rao bound of :func:`hpjax.crlb` (Kay,
-*Fundamentals of Statistical Signal Processing, Vol. 1*, 1993, §7.5: the MLE is asymptotically
+*Fundamentals of Statistical Signal Processing, Vol. 1*, 1993, ch. 7: the MLE is asymptotically
 efficient).
 
 Refinement needs the forward model, so — like the bound — this module imports the renderer
@@ -31,7 +31,8 @@ from ..render._camera import Camera
 from ..render._optics import window_half_width
 from ._marker import STATUS_OK, Marker
 
-REFINE_STATUS = ("converged", "max-steps", "non-finite", "moved-too-far", "border", "failed")
+REFINE_STATUS = ("converged", "max-steps", "non-finite", "moved-too-far", "border", "failed",
+                 "overlap")
 """Values of ``quality["refine_status"]``; the integer codes of the compiled core index this."""
 
 MAX_MOVE = 1.0
@@ -53,7 +54,7 @@ class _GridCode(HPCode):
 
     The renderer reads only ``n_modules``, ``module_size`` and ``modules`` of a code, so markers
     with different IDs (different grids) but the same N and period can share one compiled,
-    vmapped fit. Host-side only inside the compiled core; never hashed or used as a static.
+    vmapped fit. Used only inside the compiled core; never hashed or used as a static.
     """
 
     def __init__(self, n_modules: int, period: float, grid):
@@ -74,7 +75,6 @@ class _Config(eqx.Module):
     hs: tuple = eqx.field(static=True)
     chunk: int = eqx.field(static=True)
     quadrature: int = eqx.field(static=True)
-    noise: str = eqx.field(static=True)
     fit_psf: bool = eqx.field(static=True)
     max_steps: int = eqx.field(static=True)
     rtol: float = eqx.field(static=True)
@@ -111,6 +111,11 @@ def _fit_one(image, offset, pose0, s0, sign, grid, mask, camera: Camera, cfg: _C
     """LM fit of one marker on its crop; returns parameters, steps, status, χ²_red, stds."""
     dtype = image.dtype
     crop = jax.lax.dynamic_slice(image, (offset[0], offset[1]), cfg.crop)
+    # non-finite pixels (dead, NaN-flagged) get zero weight; fewer than half left: "non-finite"
+    usable = jnp.isfinite(crop)
+    crop = jnp.where(usable, crop, 0.0)
+    enough = jnp.sum(mask * usable) >= 0.5 * jnp.sum(mask)
+    mask = mask * usable
     code = _GridCode(cfg.n_modules, cfg.period, grid)
     half = cfg.n_modules * cfg.period / 4  # half side (physical units)
     x0 = pose0[0] - offset[1].astype(dtype)
@@ -134,14 +139,16 @@ def _fit_one(image, offset, pose0, s0, sign, grid, mask, camera: Camera, cfg: _C
     b0 = jnp.where(good, b_ls, jnp.asarray(camera.background, dtype))
     c0 = jnp.where(good, c_ls, jnp.asarray(camera.contrast, dtype))
 
-    # fixed noise weights from the start model (read², + shot noise when camera.gain is set)
-    if cfg.noise == "none":
-        inv_std = m
-    else:
-        mu0 = b0 + c0 * cov0
-        var = pixel_variance(mu0, camera, "shot" if cfg.noise == "shot" else "read")
-        floor = jnp.finfo(dtype).tiny if camera.gain is None else (1 / camera.gain) ** 2
-        inv_std = m / jnp.sqrt(jnp.maximum(var, floor))
+    # fixed noise weights from the start model: read² (+ signal/gain when camera.gain is set;
+    # + 1/12 DN² when quantised); unit weights when the camera has no noise
+    mu0 = b0 + c0 * cov0
+    if camera.gain is None:
+        noiseless = jnp.asarray(camera.read_noise) <= 0
+        var = jnp.where(noiseless, 1.0, pixel_variance(mu0, camera, "read"))
+    else:  # at least one electron of shot noise where the signal is ≤ 0
+        noiseless = jnp.asarray(False)
+        var = jnp.maximum(pixel_variance(mu0, camera, "shot"), (1 / camera.gain) ** 2)
+    inv_std = m / jnp.sqrt(var)
 
     start = (x0, y0, th0, s0, b0, c0, sig0, radius)
 
@@ -170,14 +177,13 @@ def _fit_one(image, offset, pose0, s0, sign, grid, mask, camera: Camera, cfg: _C
     fisher = jac.T @ jac
     d = jnp.sqrt(jnp.diagonal(fisher))
     cov = jnp.linalg.inv(fisher / (d[:, None] * d[None, :])) / (d[:, None] * d[None, :])
-    if cfg.noise == "none":
-        cov = cov * chi2
+    cov = cov * jnp.where(noiseless, chi2, 1.0)
     sd = jnp.sqrt(jnp.diagonal(cov))
 
     x, y, th, s, b, c, sig = _unpack(p, start, cfg)
     moved = jnp.max(jnp.linalg.norm(_corners(x, y, th, s, half) - _corners(x0, y0, th0, s0, half),
                                     axis=-1))
-    finite = jnp.all(jnp.isfinite(p)) & jnp.isfinite(chi2)
+    finite = jnp.all(jnp.isfinite(p)) & jnp.isfinite(chi2) & enough
     status = jnp.where(
         sol.result == optx.RESULTS.successful, _CONVERGED,
         jnp.where(sol.result == optx.RESULTS.nonlinear_max_steps_reached, _MAX_STEPS, _FAILED))
@@ -264,7 +270,8 @@ def refine(
 
     Parameters
     ----------
-    image : 2-D image (DN), ``camera.shape``.
+    image : 2-D image (DN), ``camera.shape``. Fitted in float64 when ``jax_enable_x64`` is on
+        (whatever the image dtype), else in float32.
     markers : measured markers (e.g. from :func:`hpjax.detect`); their pose, pixel size, N,
         period, ID and polarity give the model and the starting point.
     camera : the noise model — ``read_noise`` (DN), and shot noise when ``gain`` (electrons/DN)
@@ -288,19 +295,26 @@ def refine(
     Returns
     -------
     New :class:`Marker` objects, in the input order (``dataclasses.replace``): refined ``pose``
-    and ``pixel_size``, and ``quality`` entries ``refine_status`` ("converged", "max-steps" —
-    the last LM iterate is kept; "non-finite", "failed", "moved-too-far" (a corner moved more
-    than 1 px) — the start pose is kept; "border" — the code is not fully inside the image,
-    pose unchanged), ``refine_steps``, ``refine_chi2`` (reduced χ²; the residual variance in DN²
-    when the camera has no noise), ``refine_moved`` (px, largest corner displacement),
-    ``background``, ``contrast`` (DN), ``psf_sigma`` (px), and ``refine_std_x``, ``refine_std_y``
-    (px), ``refine_std_theta`` (rad), ``refine_std_pixel_size`` (Gauss–Newton standard errors).
+    and ``pixel_size``, and ``quality`` entries
+
+    - ``refine_status``: "converged"; "max-steps" (the last LM iterate is kept); "non-finite",
+      "failed", "moved-too-far" (a corner moved more than 1 px): the start pose is kept;
+      "border" (the code is not fully inside the image) and "overlap" (another marker covers
+      half of it): not fitted, pose unchanged;
+    - ``refine_steps``, ``refine_chi2`` (reduced χ²; the residual variance in DN² when the
+      camera has no noise), ``refine_moved`` (px, largest corner displacement);
+    - ``background``, ``contrast`` (DN), ``psf_sigma`` (px): the fitted nuisance parameters;
+    - ``refine_std_x``, ``refine_std_y`` (px), ``refine_std_theta`` (rad),
+      ``refine_std_pixel_size``: Gauss–Newton standard errors (NaN when the start is kept).
+
     ``Marker.status`` is not changed; markers whose status is not "ok" pass through unchanged.
     """
     img = jnp.asarray(image)
     if img.ndim != 2:
         raise ValueError(f"refine expects a 2-D image, got shape {img.shape}")
-    if not jnp.issubdtype(img.dtype, jnp.floating):
+    if not jnp.issubdtype(img.dtype, jnp.floating) or jax.config.jax_enable_x64:
+        # with x64 enabled, optimistix's LM mixes its float64 damping into a float32 problem:
+        # fit in float64 then (float32 throughout when x64 is off)
         img = img.astype(jnp.result_type(float))
     if tuple(img.shape) != tuple(camera.shape):
         raise ValueError(f"image shape {img.shape} differs from camera.shape {camera.shape}")
@@ -315,11 +329,6 @@ def refine(
     floor = 10 * math.sqrt(float(jnp.finfo(dtype).eps))  # 1.5e-7 (float64), 3.5e-3 (float32)
     rtol, atol = max(float(rtol), floor), max(float(atol), floor)
     sigma0 = float(np.asarray(camera.psf_sigma))
-    read = float(np.asarray(camera.read_noise))
-    if camera.gain is not None:
-        noise = "shot"
-    else:
-        noise = "read" if read > 0 else "none"
     sigma_cap = SIGMA_HEADROOM * sigma0 if fit_psf else sigma0
     margin = math.ceil(3 * sigma_cap + 1.5)  # px around the code's bounding box
     fp_margin = 3 * sigma0 + 1  # px: blurred code edge
@@ -372,10 +381,7 @@ def refine(
         if not fit:
             continue
 
-        n = len(fit)
-        b = _next_pow2(n)
-        pad = list(range(n)) + [0] * (b - n)
-        masks, grids = [], []
+        masks, grids, kept_fit, kept_offsets = [], [], [], []
         for j, i in enumerate(fit):
             mk = markers[i]
             r0, c0 = offsets[j]
@@ -385,13 +391,25 @@ def refine(
                     m &= ~_footprint_mask(crop[0], crop[1], r0, c0, other, fp_margin)
             if mk.id < 0:
                 m &= ~_id_mask(crop[0], crop[1], r0, c0, mk, fp_margin)
+            own = _footprint_mask(crop[0], crop[1], r0, c0, mk, 0.0)
+            if np.sum(m & own) < 0.5 * np.sum(own):  # another marker covers half of this one
+                out[i] = _with_status(mk, "overlap")
+                continue
             masks.append(m)
             grids.append(HPCode(n_modules, period, max(mk.id, 0)).modules)
+            kept_fit.append(i)
+            kept_offsets.append((r0, c0))
+        fit, offsets = kept_fit, kept_offsets
+        if not fit:
+            continue
+        n = len(fit)
+        b = _next_pow2(n)
+        pad = list(range(n)) + [0] * (b - n)
         n_par = 7 if fit_psf else 6
         cfg = _Config(
             n_modules=n_modules, period=period, crop=crop, hs=hs,
             chunk=chunk_size(crop[0] * crop[1], camera.quadrature, hs, (n_par + 1) * b),
-            quadrature=camera.quadrature, noise=noise, fit_psf=bool(fit_psf),
+            quadrature=camera.quadrature, fit_psf=bool(fit_psf),
             max_steps=int(max_steps), rtol=rtol, atol=atol)
         mks = [markers[fit[j]] for j in pad]
         poses0 = jnp.asarray([[float(np.asarray(v)) for v in (m.pose.x, m.pose.y, m.pose.theta)]
@@ -407,14 +425,15 @@ def refine(
             name = REFINE_STATUS[int(status[j])]
             x, y, th, s, bg, ct, sig = (float(v) for v in values[j])
             quality = dict(mk.quality)
+            kept = name in ("converged", "max-steps")
+            sd = [float(v) if kept else math.nan for v in std[j]]
             quality.update(
                 refine_status=name, refine_steps=int(steps[j]), refine_chi2=float(chi2[j]),
                 refine_moved=float(moved[j]), background=bg, contrast=ct, psf_sigma=sig,
-                refine_std_x=float(std[j, 0]), refine_std_y=float(std[j, 1]),
-                refine_std_theta=float(std[j, 2]), refine_std_pixel_size=float(std[j, 3]))
-            pose = Pose(x, y, float(wrap_angle(th))) if name in ("converged", "max-steps") \
-                else mk.pose
-            size_px = s if name in ("converged", "max-steps") else mk.pixel_size
+                refine_std_x=sd[0], refine_std_y=sd[1], refine_std_theta=sd[2],
+                refine_std_pixel_size=sd[3])
+            pose = Pose(x, y, float(wrap_angle(th))) if kept else mk.pose
+            size_px = s if kept else mk.pixel_size
             out[i] = dataclasses.replace(mk, pose=pose, pixel_size=size_px, quality=quality)
             if name != "converged":
                 failures.append(f"marker {mk.id}: {name}")

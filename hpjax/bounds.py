@@ -1,0 +1,374 @@
+"""Cramér–Rao lower bound of the pose of HP codes for the imaging model of :mod:`hpjax.render`.
+
+The noise-free image μ(φ) is the renderer's signal before noise and quantisation; the parameters φ
+are the pose (x, y, θ) of the code whose bound is wanted, the pixel size s, the nuisance parameters
+(background, contrast, optionally the PSF σ) and, in a scene of several codes, the other codes'
+poses. For independent Gaussian pixel noise of variance v_i(φ) the Fisher information is (Kay,
+*Fundamentals of Statistical Signal Processing, Vol. 1: Estimation Theory*, 1993, §3.9,
+the general Gaussian case)
+
+    F_jk = Σ_i ∂_j μ_i ∂_k μ_i / v_i  +  ½ Σ_i ∂_j v_i ∂_k v_i / v_i²,
+
+and the bound on the std of φ_j is √[(F⁻¹)_jj]. The Jacobian ∂μ/∂φ is forward-mode autodiff
+(``jax.linearize``, as ``jax.jacfwd``) through the renderer, so the bound is that of exactly the
+model hpjax renders and fits.
+
+Besides :mod:`hpjax.render`, this is the module that evaluates the forward model (DESIGN §3);
+:func:`hpjax.refine` renders its model through :func:`noise_free_image` from here.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from ._pose import Pose
+from .layout import HPCode
+from .render._camera import Camera
+from .render._optics import scene_coverage, window_half_width
+
+POSE_NAMES = ("x", "y", "theta")
+NUISANCE = ("background", "contrast", "psf_sigma")
+NOISE_MODELS = ("auto", "read", "shot", "gaussian")
+
+CHUNK_BUDGET = 1 << 22
+"""Elements of the largest intermediate per chunk of pixels, tangents included (bounds memory)."""
+
+
+# ------------------------------------------------------------------------------------------
+# forward model shared with refine
+# ------------------------------------------------------------------------------------------
+def chunk_size(n_pix: int, order: int, hs, n_tangents: int = 1) -> int:
+    """Pixels per chunk of :func:`noise_free_image` so one chunk stays under ``CHUNK_BUDGET``.
+
+    ``n_tangents`` is the number of forward-mode tangents carried along (``jacfwd``), which
+    multiplies the memory of every intermediate.
+    """
+    k = max((2 * h + 1 if h is not None else 40) for h in hs)
+    per_pixel = (k * k + order * order * (k + 1) * 2) * (1 + n_tangents)
+    n_chunks = max(1, math.ceil(n_pix * per_pixel / CHUNK_BUDGET))
+    return int(max(1, math.ceil(n_pix / n_chunks)))
+
+
+def noise_free_image(codes, poses, shape, *, pixel_size, psf_sigma, background, contrast, sign,
+                     quadrature: int, hs, chunk: int | None = None, saturation=None):
+    """Noise-free signal (DN) of a scene of codes on a ``shape`` image: the renderer's model.
+
+    ``background + sign·contrast·coverage``, clipped at ``saturation`` (DN, the full well) when
+    given: the image :func:`hpjax.render` draws its noise around, before quantisation.
+
+    Parameters
+    ----------
+    codes, poses : sequences of :class:`HPCode` and scalar :class:`Pose` (px, rad).
+    shape : (rows, cols) (px), static.
+    pixel_size : physical units per px. psf_sigma : px. background, contrast : DN.
+    sign : +1 (bright dots) or −1 (dark dots).
+    quadrature : Gauss–Legendre order of the pixel-aperture integral, static.
+    hs : per code, the module-window half width (static int) or None (whole grid); see
+        :func:`hpjax.render._optics.window_half_width`.
+    """
+    shape = (int(shape[0]), int(shape[1]))
+    if chunk is None:
+        chunk = chunk_size(shape[0] * shape[1], quadrature, hs)
+    cov = scene_coverage(tuple(codes), list(poses), pixel_size, psf_sigma, shape, quadrature,
+                         tuple(hs), int(chunk))
+    signal = background + sign * contrast * cov
+    if saturation is not None:
+        signal = jnp.minimum(signal, saturation)
+    return signal
+
+
+def _concrete(x) -> float | None:
+    try:
+        return float(np.asarray(x))
+    except Exception:  # a tracer
+        return None
+
+
+def resolve_noise(camera: Camera, noise: str = "auto") -> str:
+    """The noise model ("read", "shot" or "gaussian") used for ``camera``; ValueError if none.
+
+    "auto" is "read" without ``gain``, else "gaussian" for ``shot_noise="gaussian"`` (the
+    renderer then draws exactly Gaussian noise of variance read² + signal/gain) and "shot" for
+    ``shot_noise="poisson"``.
+    """
+    if noise not in NOISE_MODELS:
+        raise ValueError(f"noise must be one of {NOISE_MODELS}, got {noise!r}")
+    if noise == "auto":
+        if camera.gain is None:
+            noise = "read"
+        else:
+            noise = "gaussian" if camera.shot_noise == "gaussian" else "shot"
+    read = _concrete(camera.read_noise)
+    if noise == "read":
+        if read is not None and read <= 0:
+            raise ValueError(
+                "the camera has no noise (read_noise = 0 and no gain): the Fisher information "
+                "is infinite and there is no Cramér–Rao bound; set Camera.read_noise (DN) "
+                "and/or Camera.gain (electrons/DN)"
+            )
+        return noise
+    if camera.gain is None:
+        raise ValueError(f"noise={noise!r} needs shot noise: set Camera.gain (electrons/DN)")
+    if read is not None and read <= 0:
+        b, c = _concrete(camera.background), _concrete(camera.contrast)
+        if b is not None and c is not None:
+            lowest = b - c if camera.polarity == "dark" else b
+            if lowest <= 0:
+                raise ValueError(
+                    "with read_noise = 0 the shot-noise variance vanishes where the signal is "
+                    f"≤ 0 (lowest signal {lowest} DN): infinite Fisher information; set "
+                    "Camera.read_noise or a positive background"
+                )
+    return noise
+
+
+def pixel_variance(mean, camera: Camera, noise: str, quantization: bool = True):
+    """Per-pixel noise variance (DN²) of the noise-free ``mean`` image for model ``noise``.
+
+    read² (+ max(mean, 0)/gain for "shot"/"gaussian") (+ 1/12 when ``quantization`` and the
+    camera quantises: the uniform-rounding-error model, valid when the other noise is ≳ 0.5 DN).
+    """
+    var = jnp.broadcast_to(jnp.asarray(camera.read_noise, mean.dtype) ** 2, mean.shape)
+    if noise in ("shot", "gaussian"):
+        var = var + jnp.maximum(mean, 0) / camera.gain
+    if quantization and camera.bits is not None:
+        var = var + 1.0 / 12.0
+    return var
+
+
+# ------------------------------------------------------------------------------------------
+# result
+# ------------------------------------------------------------------------------------------
+class CRLB(eqx.Module):
+    """Cramér–Rao lower bound of a code's pose and of the other model parameters.
+
+    Attributes
+    ----------
+    std : bound on the std of each parameter, in the order of ``names``: x (px), y (px),
+        θ (rad), pixel_size (physical units per px), then the nuisance parameters —
+        background (DN), contrast (DN), psf_sigma (px) — and, in a scene, the other codes'
+        x[k], y[k] (px), theta[k] (rad). Batch axes first for a batch of poses.
+    fisher : the Fisher information matrix (parameters × parameters, the same order and units).
+    names : the parameter names (static).
+    noise : the noise model used, "read", "shot" or "gaussian" (static).
+    """
+
+    std: Float[Array, "*batch p"]
+    fisher: Float[Array, "*batch p p"]
+    names: tuple[str, ...] = eqx.field(static=True)
+    noise: str = eqx.field(static=True)
+
+    @property
+    def covariance(self) -> Float[Array, "*batch p p"]:
+        """F⁻¹ (the bound on the covariance), inverted with diagonal scaling."""
+        return _inverse(self.fisher)
+
+    @property
+    def x(self):
+        return self.std[..., 0]
+
+    @property
+    def y(self):
+        return self.std[..., 1]
+
+    @property
+    def theta(self):
+        return self.std[..., 2]
+
+    @property
+    def pixel_size(self):
+        return self.std[..., 3]
+
+    def __getitem__(self, name: str):
+        """Bound on the std of the parameter called ``name``."""
+        return self.std[..., self.names.index(name)]
+
+
+def _inverse(fisher):
+    """Inverse of symmetric positive definite matrices, equilibrated by their diagonal."""
+    d = jnp.sqrt(jnp.diagonal(fisher, axis1=-2, axis2=-1))
+    outer = d[..., :, None] * d[..., None, :]
+    return jnp.linalg.inv(fisher / outer) / outer
+
+
+# ------------------------------------------------------------------------------------------
+# crlb
+# ------------------------------------------------------------------------------------------
+def _as_scene(code, pose):
+    codes = list(code) if isinstance(code, (list, tuple)) else [code]
+    poses = list(pose) if isinstance(pose, (list, tuple)) else [pose]
+    if len(codes) != len(poses):
+        raise ValueError(f"crlb got {len(codes)} codes but {len(poses)} poses")
+    if not codes:
+        raise ValueError("crlb needs at least one code")
+    for c in codes:
+        if not isinstance(c, HPCode):
+            raise ValueError(f"crlb expects HPCode objects, got {type(c).__name__}")
+    for p in poses:
+        if not isinstance(p, Pose):
+            raise ValueError(f"crlb expects Pose objects, got {type(p).__name__}")
+    return tuple(codes), poses
+
+
+def _jacobian_one(codes, poses, geometry, shape, sign, quadrature, nuisance, hs):
+    """Noise-free image μ (flat) and its Jacobian for one scalar scene.
+
+    The Jacobian is (pixels × parameters) with the parameters (x, y, θ of code 0, pixel_size,
+    *nuisance*, x, y, θ of codes 1, 2, …); :func:`crlb` permutes them for ``which``.
+
+    ``geometry`` holds the arrays pixel_size, psf_sigma, background, contrast and saturation
+    (or None); everything that only weights the pixels (noise model, gain, bits) stays out of
+    this compiled function, so changing it does not recompile.
+    """
+    dtype = jnp.result_type(float, geometry["pixel_size"], *[p.x for p in poses])
+
+    head = [poses[0].x, poses[0].y, poses[0].theta, geometry["pixel_size"]]
+    head += [geometry[name] for name in nuisance]
+    for p in poses[1:]:
+        head += [p.x, p.y, p.theta]
+    phi0 = jnp.stack([jnp.asarray(v, dtype) for v in head])
+    n_tan = phi0.shape[0]
+    chunk = chunk_size(shape[0] * shape[1], quadrature, hs, n_tan)
+
+    def mean(phi):
+        values = dict(geometry)
+        values.update(zip(nuisance, phi[4:4 + len(nuisance)], strict=True))
+        new = [Pose(phi[0], phi[1], phi[2])]
+        for j in range(1, len(poses)):
+            i = 4 + len(nuisance) + 3 * (j - 1)
+            new.append(Pose(phi[i], phi[i + 1], phi[i + 2]))
+        img = noise_free_image(
+            codes, new, shape, pixel_size=phi[3], psf_sigma=values["psf_sigma"],
+            background=values["background"], contrast=values["contrast"], sign=sign,
+            quadrature=quadrature, hs=hs, chunk=chunk, saturation=values["saturation"])
+        return img.reshape(-1)
+
+    mu, jvp_fn = jax.linearize(mean, phi0)
+    jac = jax.vmap(jvp_fn, out_axes=1)(jnp.eye(n_tan, dtype=dtype))  # (pixels, params)
+    return mu, jac
+
+
+_jacobian_jit = eqx.filter_jit(_jacobian_one)
+
+
+def _weighted_fisher(mu, jac, camera: Camera, noise: str, quantization: bool):
+    """Jᵀ W J for the diagonal Gaussian noise of ``camera`` (batch axes first)."""
+    var = pixel_variance(mu, camera, noise, quantization)
+    weight = 1.0 / var
+    if noise == "gaussian":
+        # ½ tr(Σ⁻¹ ∂_j Σ Σ⁻¹ ∂_k Σ) with ∂v = ∂μ/gain where the signal is positive
+        dv = jnp.where(mu > 0, 1.0 / camera.gain, 0.0)
+        weight = weight + 0.5 * (dv / var) ** 2
+    fisher = jnp.einsum("...np,...n,...nq->...pq", jac, weight, jac)
+    return 0.5 * (fisher + jnp.swapaxes(fisher, -1, -2))
+
+
+def crlb(
+    code: HPCode | Sequence[HPCode],
+    pose: Pose | Sequence[Pose],
+    camera: Camera,
+    *,
+    nuisance: Sequence[str] = ("background", "contrast"),
+    noise: str = "auto",
+    which: int = 0,
+    quantization: bool = True,
+) -> CRLB:
+    """Cramér–Rao lower bound of the std of a code's pose (x, y, θ) for an imaging model.
+
+    The Fisher information of the parameters (x, y, θ, pixel_size, *nuisance*, other codes'
+    poses) is ``Jᵀ Σ⁻¹ J`` (+ the variance-derivative term for ``noise="gaussian"``), with J the
+    forward-mode Jacobian of the renderer's noise-free image (before quantisation) and Σ the
+    diagonal pixel-noise covariance (Kay, *Fundamentals of Statistical Signal Processing,
+    Vol. 1*, 1993, §3.9, the general Gaussian case). The bound on std φ_j is √[(F⁻¹)_jj]: no
+    unbiased estimator that also estimates the nuisance parameters can do better.
+
+    Parameters
+    ----------
+    code, pose : an :class:`HPCode` and its :class:`Pose` (px, rad), or lists of them (a scene).
+        Pose fields may be 1-D arrays (a batch of poses, one compiled ``vmap``); ``crlb`` is also
+        usable under ``jax.vmap``/``jax.jit`` over poses.
+    camera : the imaging model; its ``pixel_size``, ``psf_sigma``, ``background``,
+        ``contrast`` are the true values the bound is evaluated at, its ``read_noise`` (DN),
+        ``gain`` (electrons/DN) and ``bits`` give the noise.
+    nuisance : which of "background", "contrast", "psf_sigma" are unknown and estimated
+        jointly (the pixel size always is; in a scene the other codes' poses too). Fewer
+        nuisance parameters can only lower the bound.
+    noise : "read" — Gaussian read noise, variance read_noise²; "shot" — read + shot noise,
+        variance read² + signal/gain, mean-only Fisher term Jᵀ Σ⁻¹ J (exact for Poisson shot
+        noise, where the information is Σ (∂μ)²/var, and the standard approximation for
+        Poisson + Gaussian read noise); "gaussian" — the same variance with the Gaussian
+        variance-derivative term ½ tr(Σ⁻¹∂Σ Σ⁻¹∂Σ) added (exact for the renderer's
+        reparameterised Gaussian shot noise; it adds a relative 1/(2·electrons) per pixel);
+        "auto" — "read" without gain, else "gaussian" or "shot" by ``camera.shot_noise``.
+    which : index of the code whose pose comes first (in a scene).
+    quantization : add the rounding variance 1/12 DN² when ``camera.bits`` is set (an additive
+        uniform-noise model, valid when the other noise std is ≳ 0.5 DN).
+
+    Returns
+    -------
+    :class:`CRLB` with ``.std`` (x px, y px, θ rad, pixel_size units/px, …), ``.fisher``,
+    ``.names``.
+
+    Raises
+    ------
+    ValueError
+        When the camera has no noise (``read_noise = 0`` and no ``gain``: infinite
+        information), for unknown nuisance names or noise models, or a bad scene.
+
+    Notes
+    -----
+    Saturation at the full well is modelled by clipping the mean (saturated pixels carry no
+    information); clipping at 0 and 2**bits − 1 by the quantiser is not modelled.
+    """
+    codes, poses = _as_scene(code, pose)
+    nuisance = tuple(nuisance)
+    for name in nuisance:
+        if name not in NUISANCE:
+            raise ValueError(f"nuisance parameters must be among {NUISANCE}, got {name!r}")
+    if len(set(nuisance)) != len(nuisance):
+        raise ValueError(f"nuisance parameters repeated: {nuisance}")
+    which = int(which)
+    if not 0 <= which < len(codes):
+        raise ValueError(f"which = {which} is not a code index of a {len(codes)}-code scene")
+    noise = resolve_noise(camera, noise)
+    hs = tuple(window_half_width(c, camera.pixel_size, camera.psf_sigma) for c in codes)
+    def scene_names(first):
+        out = tuple(f"{n}[{first}]" for n in POSE_NAMES) + ("pixel_size",) + nuisance
+        for k in [k for k in range(len(codes)) if k != first]:
+            out += tuple(f"{n}[{k}]" for n in POSE_NAMES)
+        return out
+
+    canonical, wanted = scene_names(0), scene_names(which)
+    perm = np.array([canonical.index(n) for n in wanted])
+    names = POSE_NAMES + wanted[3:]
+
+    ndims = {np.ndim(p.x) for p in poses} | {np.ndim(p.y) for p in poses}
+    ndims |= {np.ndim(p.theta) for p in poses}
+    geometry = dict(
+        pixel_size=camera.pixel_size, psf_sigma=camera.psf_sigma, background=camera.background,
+        contrast=camera.contrast,
+        saturation=None if camera.full_well is None else camera.full_well / camera.gain)
+    static = (tuple(camera.shape), camera.sign, camera.quadrature, nuisance, hs)
+    if ndims == {0}:
+        # arrays, not Python floats: filter_jit would make floats static (a compile per pose)
+        poses = [Pose(*(jnp.asarray(f) for f in (p.x, p.y, p.theta))) for p in poses]
+        mu, jac = _jacobian_jit(codes, poses, geometry, *static)
+    else:
+        sizes = {np.shape(f)[0] for p in poses for f in (p.x, p.y, p.theta) if np.ndim(f)}
+        if not ndims <= {0, 1} or len(sizes) != 1:
+            raise ValueError("pose fields must be scalars or 1-D batches of one length")
+        (size,) = sizes
+        batched = [Pose(*(jnp.broadcast_to(jnp.asarray(f), (size,)) for f in (p.x, p.y, p.theta)))
+                   for p in poses]
+        # the same compiled function as under a user's jax.vmap over poses
+        mu, jac = jax.vmap(lambda ps: _jacobian_jit(codes, ps, geometry, *static))(batched)
+    fisher = _weighted_fisher(mu, jac[..., perm], camera, noise, quantization)
+    std = jnp.sqrt(jnp.diagonal(_inverse(fisher), axis1=-2, axis2=-1))
+    return CRLB(std=std, fisher=fisher, names=names, noise=noise)

@@ -1,0 +1,228 @@
+"""hpjax.refine: maximum-likelihood pose refinement against the renderer (optimistix LM)."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import hpjax
+from hpjax.bounds import noise_free_image
+from hpjax.estimate._marker import Marker
+from hpjax.estimate._refine import _TRACES, REFINE_STATUS, _GridCode, refine
+
+CODE = hpjax.HPCode(17, period=6.0)
+TRUE = hpjax.Pose(40.3, 39.6, 0.1)
+SHAPE = (80, 80)
+CAM = hpjax.Camera(SHAPE, pixel_size=1.0, psf_sigma=1.0, background=0.2, contrast=0.6)
+
+
+def _marker(pose, pixel_size=1.0, *, dx=0.05, dy=-0.05, dth=1e-3, ds=1e-3, **kw):
+    """A hand-made marker: the true pose perturbed as a phase estimate would be."""
+    start = hpjax.Pose(float(pose.x) + dx, float(pose.y) + dy, float(pose.theta) + dth)
+    kw = {"id": 0, "n_modules": 17, "polarity": "bright", "period": 6.0} | kw
+    return Marker(pose=start, pixel_size=pixel_size * (1 + ds), **kw)
+
+
+@pytest.fixture(scope="module")
+def clean_image():
+    return hpjax.render(CODE, TRUE, CAM)
+
+
+def _errors(mk, truth, pixel_size=1.0):
+    return (float(mk.pose.x) - float(truth.x), float(mk.pose.y) - float(truth.y),
+            float(mk.pose.theta) - float(truth.theta), mk.pixel_size / pixel_size - 1)
+
+
+def test_noise_free_recovers_truth(clean_image):
+    mk = _marker(TRUE, quality={"peak_power": 3.0})
+    (out,) = refine(clean_image, [mk], CAM)
+    q = out.quality
+    assert q["refine_status"] == "converged"
+    ex, ey, eth, es = _errors(out, TRUE)
+    assert abs(ex) <= 1e-6 and abs(ey) <= 1e-6
+    assert abs(eth) <= 1e-7
+    assert abs(es) <= 1e-7
+    assert q["background"] == pytest.approx(0.2, abs=1e-6)
+    assert q["contrast"] == pytest.approx(0.6, abs=1e-6)
+    assert q["psf_sigma"] == pytest.approx(1.0, abs=1e-6)
+    assert q["refine_chi2"] < 1e-12  # unit weights: residual variance in DN²
+    assert 1 <= q["refine_steps"] <= 50
+    assert q["peak_power"] == 3.0  # earlier quality entries are kept
+    assert out.status == "ok" and out.id == mk.id and out.period == mk.period
+    assert mk.pose.x == pytest.approx(40.35)  # the input marker is not modified
+
+
+def test_psf_sigma_misspecified_is_fitted(clean_image):
+    cam = dataclasses.replace(CAM, psf_sigma=0.9)  # 10 % off
+    (out,) = refine(clean_image, [_marker(TRUE)], cam)
+    ex, ey, eth, es = _errors(out, TRUE)
+    assert out.quality["refine_status"] == "converged"
+    assert max(abs(ex), abs(ey)) <= 1e-4
+    assert out.quality["psf_sigma"] == pytest.approx(1.0, abs=1e-5)
+
+
+def test_pixel_aperture_mismatch_small_bias():
+    # the image integrates the pixel aperture with 2×2 Gauss–Legendre nodes, the model with 4×4
+    img = hpjax.render(CODE, TRUE, dataclasses.replace(CAM, quadrature=2))
+    (out,) = refine(img, [_marker(TRUE)], CAM)
+    ex, ey, eth, es = _errors(out, TRUE)
+    assert out.quality["refine_status"] == "converged"
+    assert max(abs(ex), abs(ey)) <= 1e-4
+    assert abs(eth) <= 1e-5 and abs(es) <= 1e-5
+
+
+def test_non_gaussian_psf_small_bias():
+    # a PSF that is a mixture of two Gaussians (σ = 0.9, 1.1 px): not in the model family
+    img = 0.5 * (hpjax.render(CODE, TRUE, dataclasses.replace(CAM, psf_sigma=0.9))
+                 + hpjax.render(CODE, TRUE, dataclasses.replace(CAM, psf_sigma=1.1)))
+    (out,) = refine(img, [_marker(TRUE)], CAM)
+    ex, ey, eth, es = _errors(out, TRUE)
+    assert out.quality["refine_status"] == "converged"
+    assert max(abs(ex), abs(ey)) <= 1e-4
+    assert out.quality["psf_sigma"] == pytest.approx(1.0, abs=0.05)
+
+
+def test_noisy_image_weights_and_chi2(clean_image):
+    cam = dataclasses.replace(CAM, read_noise=0.02)
+    img = hpjax.render(CODE, TRUE, cam, key=jax.random.key(7))
+    (out,) = refine(img, [_marker(TRUE)], cam)
+    q = out.quality
+    assert q["refine_status"] == "converged"
+    assert q["refine_chi2"] == pytest.approx(1.0, abs=0.1)  # residuals / read noise
+    ex, ey, eth, _ = _errors(out, TRUE)
+    # within 5 standard errors, and the standard errors are near the bound (3.7e-3 px)
+    assert abs(ex) < 5 * q["refine_std_x"] and abs(ey) < 5 * q["refine_std_y"]
+    assert abs(eth) < 5 * q["refine_std_theta"]
+    assert q["refine_std_x"] == pytest.approx(3.7e-3, rel=0.1)
+
+
+def test_moved_too_far_keeps_start(clean_image):
+    mk = _marker(TRUE, dx=2.5, dy=0.0)
+    (out,) = refine(clean_image, [mk], CAM)
+    assert out.quality["refine_status"] == "moved-too-far"
+    assert out.quality["refine_moved"] > 1.0
+    assert out.pose == mk.pose and out.pixel_size == mk.pixel_size
+
+
+def test_non_finite_pixels(clean_image):
+    mk = _marker(TRUE)
+    # a few NaN pixels get zero weight
+    (out,) = refine(clean_image.at[40, 40:43].set(jnp.nan), [mk], CAM)
+    assert out.quality["refine_status"] == "converged"
+    assert max(abs(e) for e in _errors(out, TRUE)[:2]) <= 1e-6
+    # mostly NaN: reported, start kept
+    (out,) = refine(clean_image.at[:60].set(jnp.nan), [mk], CAM)
+    assert out.quality["refine_status"] == "non-finite"
+    assert out.pose == mk.pose and np.isnan(out.quality["refine_std_x"])
+
+
+def test_border_and_passthrough():
+    pose = hpjax.Pose(12.0, 40.0, 0.05)  # code half-width 26 px: cut by the left border
+    img = hpjax.render(CODE, pose, CAM)
+    near = _marker(pose)
+    weak = dataclasses.replace(_marker(pose), status="weak-signal")
+    before = _TRACES[0]
+    out = refine(img, [near, weak], CAM)
+    assert out[0].quality["refine_status"] == "border"
+    assert out[0].pose == near.pose and out[0].status == "ok"
+    assert out[1] is weak  # not "ok": passed through unchanged
+    assert _TRACES[0] == before  # nothing was fitted or compiled
+    assert refine(img, [], CAM) == []
+    # the same code reported twice: each copy masks the other, neither is fitted
+    twice = refine(hpjax.render(CODE, TRUE, CAM), [_marker(TRUE), _marker(TRUE)], CAM)
+    assert [m.quality["refine_status"] for m in twice] == ["overlap", "overlap"]
+    assert _TRACES[0] == before
+
+
+def test_two_code_scene_one_compilation():
+    """Two codes (IDs 0 and 1, dark dots) in one image: one vmapped fit, one compilation."""
+    codes = [hpjax.HPCode(17, 6.0, 0), hpjax.HPCode(17, 6.0, 1)]
+    cam = hpjax.Camera((72, 128), psf_sigma=1.0, polarity="dark", background=0.8,
+                       contrast=0.6)
+
+    def run(poses):
+        img = hpjax.render(codes, poses, cam)
+        mks = [_marker(p, id=c.marker_id, polarity="dark", dx=0.04 * (-1) ** k)
+               for k, (c, p) in enumerate(zip(codes, poses, strict=True))]
+        return refine(img, mks, cam)
+
+    before = _TRACES[0]
+    poses = [hpjax.Pose(32.2, 36.1, 0.05), hpjax.Pose(95.4, 35.7, -0.08)]
+    out = run(poses)
+    assert _TRACES[0] == before + 1
+    for mk, truth in zip(out, poses, strict=True):
+        assert mk.quality["refine_status"] == "converged"
+        ex, ey, eth, es = _errors(mk, truth)
+        assert max(abs(ex), abs(ey)) <= 1e-6 and abs(es) <= 1e-7
+    assert [m.id for m in out] == [0, 1]
+    run([hpjax.Pose(31.9, 36.4, 0.03), hpjax.Pose(95.1, 36.0, -0.06)])  # new image, same sizes
+    assert _TRACES[0] == before + 1
+
+
+def test_unknown_id_is_masked():
+    code = hpjax.HPCode(17, 6.0, 1)  # the image shows ID 1; the marker's ID is unknown (−1)
+    img = hpjax.render(code, TRUE, CAM)
+    (out,) = refine(img, [_marker(TRUE, id=-1)], CAM)
+    ex, ey, _, es = _errors(out, TRUE)
+    assert out.quality["refine_status"] == "converged"
+    assert max(abs(ex), abs(ey)) <= 1e-6 and abs(es) <= 1e-7
+
+
+def test_grid_code_matches_renderer():
+    """The traced-grid code used inside the vmapped fit renders like the HPCode of that ID."""
+    code = hpjax.HPCode(17, 6.0, 1)
+    grid = _GridCode(17, 6.0, jnp.asarray(code.modules, float))
+    pose = hpjax.Pose(jnp.asarray(40.3), jnp.asarray(39.6), jnp.asarray(0.1))
+    ours = noise_free_image((grid,), (pose,), SHAPE, pixel_size=1.0, psf_sigma=1.0,
+                            background=0.2, contrast=0.6, sign=1.0, quadrature=4, hs=(None,))
+    ref = hpjax.render(code, pose, CAM)
+    np.testing.assert_allclose(ours, ref, rtol=0, atol=1e-12)
+
+
+def test_host_boundary_errors(clean_image):
+    with pytest.raises(ValueError, match="camera.shape"):
+        refine(clean_image[:60], [_marker(TRUE)], CAM)
+    with pytest.raises(ValueError, match="2-D"):
+        refine(clean_image[None], [_marker(TRUE)], CAM)
+    with pytest.raises(ValueError, match="Marker"):
+        refine(clean_image, [TRUE], CAM)
+    with pytest.raises(ValueError, match="max_steps"):
+        refine(clean_image, [_marker(TRUE)], CAM, max_steps=0)
+    assert set(REFINE_STATUS) >= {"converged", "max-steps", "non-finite", "moved-too-far",
+                                  "border"}
+
+
+@pytest.mark.slow
+def test_float32():
+    cam = hpjax.Camera(SHAPE, psf_sigma=1.0, background=0.2, contrast=0.6, read_noise=0.02)
+    img = hpjax.render(CODE, TRUE, cam, key=jax.random.key(1))
+    ref = refine(img, [_marker(TRUE)], cam)[0]
+    (out,) = refine(img.astype(jnp.float32), [_marker(TRUE)], cam)  # fitted in float64 (x64)
+    assert out.quality["refine_status"] == "converged"
+    assert abs(float(out.pose.x) - float(ref.pose.x)) < 1e-6
+    with jax.enable_x64(False):  # float32 throughout
+        cam32 = hpjax.Camera(SHAPE, psf_sigma=1.0, background=0.2, contrast=0.6)
+        clean = hpjax.render(CODE, TRUE, cam32)
+        noisy = clean + 0.02 * jax.random.normal(jax.random.key(1), SHAPE)
+        assert clean.dtype == jnp.float32
+        (ideal,) = refine(clean, [_marker(TRUE)], cam32)
+        (noise,) = refine(noisy, [_marker(TRUE)], dataclasses.replace(cam32, read_noise=0.02))
+    assert ideal.quality["refine_status"] == "converged"
+    ex, ey, eth, es = _errors(ideal, TRUE)
+    # float32 (resolution 4e-6 px at x = 40 px; tolerances floored at 3.5e-3): ≈ 2e-5 px
+    assert max(abs(ex), abs(ey)) < 1e-4 and abs(es) < 1e-5
+    assert noise.quality["refine_status"] == "converged"
+    assert abs(float(noise.pose.x) - 40.3) < 0.02  # 5 × the bound
+    print(f"\nfloat32 noise-free errors: x {ex:.1e} px, y {ey:.1e} px, θ {eth:.1e} rad, "
+          f"s {es:.1e}; noisy: {noise.quality['refine_steps']} steps")
+
+
+@pytest.mark.slow
+def test_throw_and_max_steps(clean_image):
+    mk = _marker(TRUE)
+    (out,) = refine(clean_image, [mk], CAM, max_steps=1)
+    assert out.quality["refine_status"] == "max-steps"
+    with pytest.raises(RuntimeError, match="max-steps"):
+        refine(clean_image, [mk], CAM, max_steps=1, throw=True)
