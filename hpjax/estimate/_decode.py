@@ -25,10 +25,10 @@ def sample_bilinear(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarr
     return np.where(inside, v, np.nan)
 
 
-def module_levels(image, n_modules, x, y, theta, module_px, samples: int = 3) -> np.ndarray:
-    """Mean image level over the central half of every module, N×N [row, col] (NaN outside)."""
+def module_levels(image, n_modules, x, y, theta, module_px, samples: int = 5) -> np.ndarray:
+    """Mean image level over the central 70 % of every module, N×N [row, col] (NaN outside)."""
     idx = np.arange(n_modules) - (n_modules - 1) / 2
-    off = (np.arange(samples) - (samples - 1) / 2) / samples * 0.5  # within ±¼ module
+    off = (np.arange(samples) - (samples - 1) / 2) / samples * 0.7  # within ±0.35 module
     uu = idx[None, :, None, None] + off[None, None, None, :]
     vv = idx[:, None, None, None] + off[None, None, :, None]
     uu, vv = np.broadcast_arrays(uu, vv)

@@ -11,7 +11,13 @@ import numpy as np
 from .._pose import Pose
 from ..layout import FINDER_SIZE
 from ._decode import decode
-from ._finders import CoarseCode, find_finders, group_triples, nearest_code_size
+from ._finders import (
+    CoarseCode,
+    find_finders,
+    group_triples,
+    nearest_code_size,
+    noise_to_range,
+)
 from ._marker import Marker
 from ._phase import OK, STATUS_NAMES, EstimatorConfig, estimate
 
@@ -128,8 +134,16 @@ def detect(
     if float(np.ptp(img)) == 0.0:
         return []
 
-    finders = find_finders(img, polarity=polarity, **(finder_options or {}))
+    options = dict(finder_options or {})
+    finders = find_finders(img, polarity=polarity, **options)
     coarse = group_triples(finders, n_modules=n_modules)
+    if not coarse and "smoothing" not in options and noise_to_range(img) >= 0.02:
+        # noisy image and nothing found: noise breaks rings at random, so try other scales
+        for smoothing in (1.5, 1.0, 2.5):
+            finders = find_finders(img, polarity=polarity, smoothing=smoothing, **options)
+            coarse = group_triples(finders, n_modules=n_modules)
+            if coarse:
+                break
 
     config = EstimatorConfig() if config is None else config
     markers: list[Marker] = []

@@ -14,7 +14,7 @@ import itertools
 import math
 
 import numpy as np
-from skimage import filters, measure
+from skimage import filters, measure, morphology
 
 from ..layout import FINDER_SIZE
 
@@ -48,6 +48,16 @@ class CoarseCode:
         return 2 * self.module
 
 
+def _despeckle(binary: np.ndarray, size: int) -> np.ndarray:
+    """Fill holes and drop specks of at most ``size`` px (noise would break the rings)."""
+    try:  # scikit-image ≥ 0.26
+        binary = morphology.remove_small_holes(binary, max_size=size)
+        return morphology.remove_small_objects(binary, max_size=size)
+    except TypeError:
+        binary = morphology.remove_small_holes(binary, area_threshold=size)
+        return morphology.remove_small_objects(binary, min_size=size + 1)
+
+
 def _finders_in(binary: np.ndarray, polarity: str, min_module: float, max_module: float):
     labels = measure.label(binary, connectivity=2)
     props = measure.regionprops(labels)
@@ -61,15 +71,15 @@ def _finders_in(binary: np.ndarray, polarity: str, min_module: float, max_module
         if filled > max_filled:
             continue
         ring_frac = p.area / filled
-        if not 0.3 < ring_frac < 0.72:
+        if not 0.25 < ring_frac < 0.8:
             continue
         r0, c0, r1, c1 = p.bbox
         h, w = r1 - r0, c1 - c0
-        if not 0.6 < h / w < 1.0 / 0.6:
+        if not 0.5 < h / w < 2.0:
             continue
         # a square ring: its filled region is convex
         filled_img = p.image_filled
-        if filled / p.area_convex < 0.85:
+        if filled / p.area_convex < 0.7:
             continue
         cy, cx = p.centroid  # of the ring; the filled centroid below is better
         fy, fx = np.argwhere(filled_img).mean(axis=0) + (r0, c0)
@@ -81,7 +91,7 @@ def _finders_in(binary: np.ndarray, polarity: str, min_module: float, max_module
             continue
         core = props[core_label - 1]
         core_frac = core.area / filled
-        if not 0.07 < core_frac < 0.4:
+        if not 0.05 < core_frac < 0.45:
             continue
         # a threshold bias δ grows the outer side (7m + 2δ) and shrinks the hole (5m − 2δ):
         # their mean side, 6m, does not depend on it
@@ -96,22 +106,45 @@ def _finders_in(binary: np.ndarray, polarity: str, min_module: float, max_module
     return out
 
 
+def noise_to_range(image: np.ndarray) -> float:
+    """Robust pixel-noise std over the 1–99 % intensity range (0 for a noise-free image).
+
+    The noise is the median absolute horizontal difference / (√2·0.6745), which flat areas
+    dominate in images of a code.
+    """
+    img = np.asarray(image, dtype=np.float64)
+    lo, hi = np.percentile(img, [1, 99])
+    if not hi > lo:
+        return 0.0
+    sigma = np.median(np.abs(np.diff(img, axis=1))) / (np.sqrt(2) * 0.6745)
+    return float(sigma / (hi - lo))
+
+
+def auto_smoothing(image: np.ndarray) -> float:
+    """Pre-smoothing σ (px) for the finder search: none for clean images, more when noisy."""
+    r = noise_to_range(image)
+    return 0.0 if r < 0.02 else (1.0 if r < 0.08 else 2.0)
+
+
 def find_finders(
     image: np.ndarray,
     *,
     polarity: str | None = None,
     min_module: float = 1.5,
     max_module: float = 60.0,
-    smoothing: float = 0.0,
+    smoothing: float | None = None,
     background_scales: tuple[float, ...] = (3.0, 8.0, 24.0),
 ) -> list[Finder]:
     """Finder candidates of either (or the given) polarity in a 2-D float image.
 
-    The image is smoothed by ``smoothing`` px (noise), thresholded against its local mean at
-    each of ``background_scales`` (px, Gaussian σ), and the ring-with-core components of each
-    binary image are kept; duplicates across scales are merged.
+    The image is smoothed by ``smoothing`` px (Gaussian σ; None chooses it from the image's
+    noise, see :func:`auto_smoothing`), thresholded against its local mean at each of
+    ``background_scales`` (px, Gaussian σ), and the ring-with-core components of each binary
+    image are kept; duplicates across scales are merged.
     """
     img = np.asarray(image, dtype=np.float64)
+    if smoothing is None:
+        smoothing = auto_smoothing(img)
     if smoothing > 0:
         img = filters.gaussian(img, sigma=smoothing, preserve_range=True)
     polarities = ("bright", "dark") if polarity is None else (polarity,)
@@ -120,6 +153,8 @@ def find_finders(
         local = filters.gaussian(img, sigma=scale, preserve_range=True)
         for pol in polarities:
             binary = img > local if pol == "bright" else img < local
+            if smoothing > 0:  # noisy: break thin noise bridges, fill specks
+                binary = _despeckle(morphology.opening(binary, morphology.disk(1)), 6)
             found.extend(_finders_in(binary, pol, min_module, max_module))
     # merge duplicates (same polarity, centres within one module): keep the best-scored
     found.sort(key=lambda f: f.score)

@@ -1,0 +1,209 @@
+"""detect(): rendered scenes with known truth, real microscope images, and bad input."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from skimage import filters
+from skimage.io import imread
+
+from hpjax import Camera, HPCode, Pose, detect, relative_pose, render
+from hpjax.estimate._detect import as_gray_image
+from hpjax.layout import finder_pattern
+
+
+def _angle_diff(a, b):
+    return float(np.angle(np.exp(1j * (a - b))))
+
+
+def _scene(codes, poses, shape=(512, 512), **camera):
+    cam = Camera(shape, pixel_size=camera.pop("pixel_size", 1.0), psf_sigma=1.0, **camera)
+    return np.array(render(codes, poses, cam))
+
+
+@pytest.fixture(scope="module")
+def ideal_case():
+    """N = 33, 8 px period, 512×512, float64, no noise, σ = 1 px; poses within ±80 px."""
+    rng = np.random.default_rng(7)
+    code = HPCode(33, 8.0, marker_id=301)
+    truths = [Pose(256 + rng.uniform(-80, 80), 256 + rng.uniform(-80, 80),
+                   rng.uniform(-np.pi, np.pi)) for _ in range(3)]
+    images = [_scene(code, t) for t in truths]
+    found = [detect(im, period=8.0, snapshot=256) for im in images]
+    return code, truths, found
+
+
+def test_ideal_images(ideal_case):
+    """Measured ≈ 2e-7 px, 1e-8 rad; acceptance 1e-4 px std / 3e-4 max, 5e-6 rad, 2e-4 size."""
+    code, truths, found = ideal_case
+    for truth, markers in zip(truths, found, strict=True):
+        assert len(markers) == 1
+        m = markers[0]
+        assert m.status == "ok" and m.id == 301 and m.n_modules == 33
+        assert m.polarity == "bright"
+        assert abs(float(m.pose.x) - float(truth.x)) < 2e-5
+        assert abs(float(m.pose.y) - float(truth.y)) < 2e-5
+        assert abs(_angle_diff(float(m.pose.theta), float(truth.theta))) < 1e-6
+        assert abs(m.pixel_size - 1.0) < 2e-4
+        assert m.quality["id_confidence"] > 0.8 and m.quality["layout_match"] > 0.99
+
+
+def test_marker_fields_and_relative_pose(ideal_case):
+    code, truths, found = ideal_case
+    m = found[0][0]
+    row = m.as_dict()
+    for key in ("id", "x", "y", "theta", "pixel_size", "x_phys", "y_phys", "status",
+                "peak_power", "residual_rms", "non_orthogonality", "period_u", "period_v"):
+        assert key in row
+    assert m.physical_position == pytest.approx((float(m.pose.x) * m.pixel_size,
+                                                 float(m.pose.y) * m.pixel_size))
+    rel = relative_pose(m, m)
+    assert float(rel.x) == 0 and float(rel.theta) == 0
+
+
+def test_two_codes_same_id_dark_polarity_and_relative_pose():
+    """Two codes with the same ID are both reported; dark dots; relative pose in code-1 axes."""
+    code = HPCode(33, 6.0, marker_id=12)
+    p1, p2 = Pose(150.4, 160.2, 0.1), Pose(370.7, 330.1, 0.1 + np.pi / 2)
+    img = _scene([code, code], [p1, p2], background=3000.0, contrast=2000.0, polarity="dark")
+    markers = detect(img, period=6.0)
+    assert [m.id for m in markers] == [12, 12]
+    assert all(m.status == "ok" and m.polarity == "dark" for m in markers)
+    a, b = markers
+    for m, t in ((a, p1), (b, p2)):
+        assert abs(float(m.pose.x) - float(t.x)) < 1e-4
+        assert abs(float(m.pose.y) - float(t.y)) < 1e-4
+    rel = relative_pose(a, b)
+    c, s = np.cos(0.1), np.sin(0.1)
+    dx, dy = 370.7 - 150.4, 330.1 - 160.2  # px; pixel size 1 (physical units per px)
+    assert float(rel.x) == pytest.approx(c * dx + s * dy, rel=1e-5)
+    assert float(rel.y) == pytest.approx(-s * dx + c * dy, rel=1e-5)
+    assert float(rel.theta) == pytest.approx(np.pi / 2, abs=1e-6)
+
+
+def test_noisy_twelve_bit_image_is_detected():
+    code = HPCode(33, 8.0, marker_id=77)
+    truth = Pose(250.3, 262.8, -0.6)
+    cam = Camera((512, 512), pixel_size=1.0, psf_sigma=1.0, background=1000.0, contrast=2000.0,
+                 read_noise=650.0, bits=12)
+    img = np.asarray(render(code, truth, cam, key=__import__("jax").random.key(3)))
+    (m,) = detect(img.astype(np.uint16), period=8.0)
+    assert m.status == "ok" and m.id == 77
+    assert abs(float(m.pose.x) - float(truth.x)) < 0.1  # CRLB ≈ 0.016 px here
+    assert abs(float(m.pose.y) - float(truth.y)) < 0.1
+
+
+def _qr_like(size=25, ppm=6, seed=0):
+    """A plain QR-code-like bitmap: three finders, timing rows, random data modules."""
+    rng = np.random.default_rng(seed)
+    grid = rng.random((size, size)) < 0.5
+    grid[:8, :8] = grid[:8, -8:] = grid[-8:, :8] = False
+    for r0, c0 in ((0, 0), (0, size - 7), (size - 7, 0)):
+        grid[r0:r0 + 7, c0:c0 + 7] = finder_pattern()
+    grid[6, 8:-8] = np.arange(8, size - 8) % 2 == 0
+    grid[8:-8, 6] = np.arange(8, size - 8) % 2 == 0
+    img = np.kron(np.pad(grid, 4), np.ones((ppm, ppm)))
+    return 255 * (1 - filters.gaussian(img, 1.0))
+
+
+@pytest.mark.parametrize(
+    "image",
+    [
+        np.zeros((200, 200)),
+        np.random.default_rng(0).normal(100, 20, (300, 300)),
+        _qr_like(),
+        np.full((128, 128), 255, np.uint8),
+        np.full((64, 64), np.nan),
+        np.zeros((1, 1)),
+        np.zeros((0, 5)),
+    ],
+    ids=["blank", "noise", "qr-code", "saturated", "nan", "1x1", "empty"],
+)
+def test_bad_images_give_no_markers(image):
+    assert detect(image, period=8.0) == []
+
+
+def test_code_cut_by_border_is_reported_not_dropped():
+    code = HPCode(33, 6.0, marker_id=3)
+    img = _scene(code, Pose(95.0, 160.0, 0.0), shape=(320, 320))
+    img[:, :5] = 0  # the code's left edge touches the image border
+    markers = detect(img, period=6.0)
+    assert len(markers) == 1 and markers[0].status == "border"
+    assert abs(float(markers[0].pose.x) - 95.0) < 1.0  # coarse pose
+
+
+def test_nan_pixels_and_rgb_input():
+    code = HPCode(33, 6.0, marker_id=9)
+    img = _scene(code, Pose(160.2, 158.9, 0.3), shape=(320, 320))
+    img[5:9, 5:9] = np.nan
+    assert [m.id for m in detect(img, period=6.0)] == [9]
+    rgb = np.repeat(img[..., None], 3, axis=-1)
+    assert [m.id for m in detect(np.nan_to_num(rgb), period=6.0)] == [9]
+
+
+@pytest.mark.parametrize("bad", [np.zeros((4, 4, 5)), np.zeros((3, 3, 3, 3)), "image.png"])
+def test_invalid_arrays_raise_value_error(bad):
+    with pytest.raises((ValueError, TypeError)):
+        detect(bad, period=8.0)
+
+
+@pytest.mark.parametrize("period", [0.0, -1.0, float("nan")])
+def test_invalid_period_raises(period):
+    with pytest.raises(ValueError, match="period"):
+        detect(np.zeros((32, 32)), period=period)
+
+
+# -- real microscope images (../shared/data) ------------------------------------------------
+
+REAL = {
+    # file: (period, N, pixel size (µm/px), ids)
+    "HPCodeImage_20um.png": (20.0, 39, 2.40, [0, 1]),
+    "Image96.png": (15.5, 33, 1.04, [0, 1]),
+    "code31.jpg": (15.5, 37, 15.5 / 7.5, [0, 1, 2]),
+}
+
+
+def _real(data_dir, name):
+    return as_gray_image(imread(data_dir / name))
+
+
+@pytest.mark.parametrize("name", list(REAL))
+def test_real_images(data_dir, name):
+    period, n, pixel_size, ids = REAL[name]
+    markers = detect(_real(data_dir, name), period=period)
+    assert sorted(m.id for m in markers) == ids  # every code, no false marker
+    for m in markers:
+        assert m.status == "ok" and m.n_modules == n
+        assert m.pixel_size == pytest.approx(pixel_size, rel=0.01)
+
+
+def _check_transformed(data_dir, name, quarter_turns):
+    period = REAL[name][0]
+    img = _real(data_dir, name)
+    base = {m.id: m for m in detect(img, period=period)}
+    inverted = {m.id: m for m in detect(img.max() - img, period=period)}
+    for i, m in base.items():
+        assert abs(float(inverted[i].pose.x) - float(m.pose.x)) < 0.02
+        assert abs(float(inverted[i].pose.y) - float(m.pose.y)) < 0.02
+    rows, cols = img.shape
+    for k in quarter_turns:
+        rotated = {m.id: m for m in detect(np.rot90(img, k), period=period)}
+        for i, m in base.items():
+            x, y = float(m.pose.x), float(m.pose.y)
+            # np.rot90 (counter-clockwise on screen) by k quarter turns
+            for _ in range(k):
+                x, y, rows_k = y, (cols - 1) - x, cols
+                cols, rows = rows, rows_k
+            r = rotated[i]
+            assert abs(float(r.pose.x) - x) < 0.02 and abs(float(r.pose.y) - y) < 0.02
+            assert abs(_angle_diff(float(r.pose.theta), float(m.pose.theta) - k * np.pi / 2)) < 1e-4
+        rows, cols = img.shape
+
+
+def test_real_image_inversion_and_rotation_small(data_dir):
+    _check_transformed(data_dir, "HPCodeImage_20um.png", [1, 2, 3])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["Image96.png", "code31.jpg"])
+def test_real_image_inversion_and_rotation_large(data_dir, name):
+    _check_transformed(data_dir, name, [1, 2, 3])
