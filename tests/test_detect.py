@@ -124,11 +124,11 @@ def test_bad_images_give_no_markers(image):
 
 def test_code_cut_by_border_is_reported_not_dropped():
     code = HPCode(33, 6.0, marker_id=3)
-    img = _scene(code, Pose(95.0, 160.0, 0.0), shape=(320, 320))
-    img[:, :5] = 0  # the code's left edge touches the image border
+    # the code's left edge (x = 51 − 49.5 px) is within a module of the image border
+    img = _scene(code, Pose(51.0, 160.0, 0.0), shape=(320, 320))
     markers = detect(img, period=6.0)
     assert len(markers) == 1 and markers[0].status == "border"
-    assert abs(float(markers[0].pose.x) - 95.0) < 1.0  # coarse pose
+    assert abs(float(markers[0].pose.x) - 51.0) < 1.0  # coarse pose
 
 
 def test_nan_pixels_and_rgb_input():
@@ -184,19 +184,18 @@ def _check_transformed(data_dir, name, quarter_turns):
     for i, m in base.items():
         assert abs(float(inverted[i].pose.x) - float(m.pose.x)) < 0.02
         assert abs(float(inverted[i].pose.y) - float(m.pose.y)) < 0.02
-    rows, cols = img.shape
     for k in quarter_turns:
         rotated = {m.id: m for m in detect(np.rot90(img, k), period=period)}
         for i, m in base.items():
             x, y = float(m.pose.x), float(m.pose.y)
-            # np.rot90 (counter-clockwise on screen) by k quarter turns
+            rows, cols = img.shape
+            # np.rot90 (counter-clockwise on screen): (x, y) → (y, cols − 1 − x), shape swaps
             for _ in range(k):
-                x, y, rows_k = y, (cols - 1) - x, cols
-                cols, rows = rows, rows_k
+                x, y = y, (cols - 1) - x
+                rows, cols = cols, rows
             r = rotated[i]
             assert abs(float(r.pose.x) - x) < 0.02 and abs(float(r.pose.y) - y) < 0.02
             assert abs(_angle_diff(float(r.pose.theta), float(m.pose.theta) - k * np.pi / 2)) < 1e-4
-        rows, cols = img.shape
 
 
 def test_real_image_inversion_and_rotation_small(data_dir):
