@@ -2,13 +2,17 @@
 
 from importlib.metadata import PackageNotFoundError, version
 
+from . import sensor as sensor
 from ._pose import Pose as Pose
 from ._pose import wrap_angle as wrap_angle
+from .bounds import CRLB as CRLB
+from .bounds import crlb as crlb
 from .estimate import EstimatorConfig as EstimatorConfig
 from .estimate import Marker as Marker
 from .estimate import PhaseEstimate as PhaseEstimate
 from .estimate import detect as detect
 from .estimate import estimate as estimate
+from .estimate import refine as refine
 from .estimate import relative_pose as relative_pose
 from .layout import HPCode as HPCode
 from .render import Camera as Camera

@@ -12,4 +12,5 @@ from ._phase import STATUS_NAMES as STATUS_NAMES
 from ._phase import EstimatorConfig as EstimatorConfig
 from ._phase import PhaseEstimate as PhaseEstimate
 from ._phase import estimate as estimate
+from ._refine import refine as refine
 from ._relative import relative_pose as relative_pose
