@@ -1,0 +1,639 @@
+"""Frame-to-frame tracking of HP codes: one compiled step per frame, ``lax.scan``-able.
+
+A :class:`Tracker` is seeded by a full :func:`hpjax.detect` on a first frame. Each later frame is
+measured by one jit-compiled, static-shaped step (:func:`track_step`):
+
+1. the rough pose of every marker is its last good pose;
+2. an S×S snapshot around it is cut on the device with ``jax.lax.dynamic_slice`` (its origin
+   clamped so that it stays inside the frame) and converted to the estimator's float dtype;
+3. one batched call of the fine phase estimator (``hpjax.estimate``'s vmapped core) measures all
+   markers at once;
+4. the poses are moved back to frame coordinates and checked: a marker is *lost* when the
+   estimator's status is not ok, when it moved more than a threshold since the last frame, when
+   its code (with a module of margin) leaves the frame, or when its spectral peak fell below a
+   fraction of its peak at seeding. A lost marker keeps its last good pose and stays lost.
+
+Inside ``jit``/``scan`` nothing can re-detect a lost marker (the coarse finder search runs on the
+host), so in :meth:`Tracker.run` (and :func:`track_run`) lost markers stay lost, with their
+status, until the host re-seeds them (:meth:`Tracker.redetect`). :meth:`Tracker.update`, the
+host loop, does that itself: when a marker is lost it runs :func:`hpjax.detect` on that frame,
+matches the found codes to the lost slots by ID and nearest position, and measures the frame
+again from the re-seeded state.
+
+Inter-frame motion must stay below half a pixel period (λ_px/2) along the lattice (a quarter is
+comfortable): the phase method resolves the lattice position modulo one period from the rough
+pose, so a larger step would be measured one period off (``max_jump`` flags steps above
+0.35 λ_px by default).
+
+The phase method is that of André et al., IEEE T-ASE 2022 (see ``hpjax.estimate``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Bool, Float, Int, Shaped
+
+from ._pose import Pose, wrap_angle
+from .estimate._detect import SNAPSHOT_SIZES, detect
+from .estimate._marker import Marker
+from .estimate._phase import OK as _ESTIMATE_OK
+from .estimate._phase import EstimatorConfig, _estimate_batch
+
+# per-marker status of a tracking step
+TRACK_OK = 0
+LOST_ESTIMATE = 1  # the fine estimator's status was not ok (see ``estimator_status``)
+LOST_JUMP = 2  # moved or turned more than the thresholds since the last frame
+LOST_OUT_OF_FRAME = 3  # the code (with its margin) leaves the frame
+LOST_SIGNAL = 4  # spectral peak power below ``min_power_ratio`` × its value at seeding
+EMPTY = 5  # an unused marker slot
+TRACK_STATUS_NAMES = {
+    TRACK_OK: "ok",
+    LOST_ESTIMATE: "estimate-failed",
+    LOST_JUMP: "jump",
+    LOST_OUT_OF_FRAME: "out-of-frame",
+    LOST_SIGNAL: "signal-lost",
+    EMPTY: "empty",
+}
+
+# incremented each time the step is traced (compiled): a test hook, no other use
+_TRACES = [0]
+
+
+class TrackSpec(eqx.Module):
+    """Static description of a tracking problem (every field is static: shapes and options).
+
+    Attributes
+    ----------
+    frame_shape : (rows, cols) of the frames (px).
+    snapshot : snapshot size S (px), even.
+    n_markers : number of marker slots M.
+    n_modules : N of the tracked codes (one N per tracker).
+    dtype : float dtype of the estimator ("float32" or "float64"); frames of any numeric dtype
+        are converted to it on the device (only the snapshots are converted).
+    config : options of the fine estimator.
+    max_jump : largest accepted motion (px) of a code centre between its last good pose and its
+        measurement; None: ``jump_fraction`` × its pixel period.
+    jump_fraction : see ``max_jump`` (default 0.35: motion must stay below λ_px/2 anyway).
+    max_rotation : largest accepted rotation (rad) between last good pose and measurement.
+    min_power_ratio : a marker is lost when its spectral peak power falls below this fraction
+        of its value at the first step after seeding (a code blanked, covered or defocused).
+    margin : modules of margin around the code that must lie inside the frame.
+    """
+
+    frame_shape: tuple[int, int] = eqx.field(static=True)
+    snapshot: int = eqx.field(static=True)
+    n_markers: int = eqx.field(static=True)
+    n_modules: int = eqx.field(static=True)
+    dtype: str = eqx.field(static=True, default="float64")
+    config: EstimatorConfig = eqx.field(static=True, default_factory=EstimatorConfig)
+    max_jump: float | None = eqx.field(static=True, default=None)
+    jump_fraction: float = eqx.field(static=True, default=0.35)
+    max_rotation: float = eqx.field(static=True, default=0.1)
+    min_power_ratio: float = eqx.field(static=True, default=0.25)
+    margin: float = eqx.field(static=True, default=1.0)
+
+
+class TrackState(eqx.Module):
+    """Array state of a tracker (M marker slots).
+
+    Attributes
+    ----------
+    pose : last good pose of each marker in frame coordinates (px, rad).
+    pixel_period : last good lattice period (px).
+    sign : +1 for bright dots, −1 for dark dots.
+    marker_id : decoded ID of each slot (−1 for an empty slot).
+    status : 0 while tracked; once lost, the reason (``TRACK_STATUS_NAMES``), kept until the
+        host re-seeds the slot.
+    ref_power : peak power at the first step after seeding (NaN until measured).
+    period : the codes' period λ (physical units), for the pixel size λ / pixel period.
+    frame : number of steps taken.
+    """
+
+    pose: Pose
+    pixel_period: Float[Array, " M"]
+    sign: Float[Array, " M"]
+    marker_id: Int[Array, " M"]
+    status: Int[Array, " M"]
+    ref_power: Float[Array, " M"]
+    period: Float[Array, ""]
+    frame: Int[Array, ""]
+
+
+class TrackResult(eqx.Module):
+    """Per-frame result of a tracking step (batched ``(T, M)`` when stacked by a scan).
+
+    Attributes
+    ----------
+    pose : pose of each marker in frame coordinates (px, rad); the last good pose when lost.
+    pixel_size : λ / pixel period (physical units per px).
+    pixel_period : lattice period (px).
+    status : 0 when tracked in this frame, else a code of ``TRACK_STATUS_NAMES``.
+    estimator_status : the fine estimator's own status (``hpjax.estimate.STATUS_NAMES``).
+    peak_power : fraction of the snapshot's AC spectral energy in the fundamental bands.
+    residual_rms : largest weighted rms phase residual of the plane fits (rad).
+    jump : distance (px) between the last good centre (the rough one) and the measured one.
+    reseeded : True where :meth:`Tracker.update` re-seeded the slot from a detection in this
+        frame (always False from the pure step).
+    """
+
+    pose: Pose
+    pixel_size: Float[Array, "*T M"]
+    pixel_period: Float[Array, "*T M"]
+    status: Int[Array, "*T M"]
+    estimator_status: Int[Array, "*T M"]
+    peak_power: Float[Array, "*T M"]
+    residual_rms: Float[Array, "*T M"]
+    jump: Float[Array, "*T M"]
+    reseeded: Bool[Array, "*T M"]
+
+
+def _code_inside(x, y, theta, pixel_period, n_modules, margin, rows, cols):
+    """True where the code square, plus ``margin`` modules, lies inside the frame."""
+    h = (n_modules / 2 + margin) * pixel_period / 2
+    c, s = jnp.cos(theta), jnp.sin(theta)
+    # the half-extent of a rotated square along each image axis
+    ex = h * (jnp.abs(c) + jnp.abs(s))
+    return (x - ex >= 0) & (x + ex <= cols - 1) & (y - ex >= 0) & (y + ex <= rows - 1)
+
+
+def _step(spec: TrackSpec, state: TrackState, frame) -> tuple[TrackState, TrackResult]:
+    """The body of one tracking step (pure, static shapes)."""
+    dtype = jnp.dtype(spec.dtype)
+    rows, cols = spec.frame_shape
+    s = spec.snapshot
+    if frame.shape != (rows, cols):  # static check (shapes are static under jit)
+        raise ValueError(f"frame must have shape {spec.frame_shape}, got {frame.shape}")
+    if not (jnp.issubdtype(frame.dtype, jnp.floating) or jnp.issubdtype(frame.dtype, jnp.integer)
+            or frame.dtype == jnp.bool_):
+        raise ValueError(f"frame must be a real numeric array, got dtype {frame.dtype}")
+    if s > rows or s > cols:  # small frame: pad (bottom/right, coordinates unchanged) with its mean
+        frame = frame.astype(dtype)
+        fill = jnp.mean(frame)
+        frame = jnp.pad(frame, ((0, max(s - rows, 0)), (0, max(s - cols, 0))),
+                        constant_values=fill)
+    prows, pcols = frame.shape
+
+    prev = state.pose  # the rough pose: the last good one
+    finite = jnp.isfinite(prev.x) & jnp.isfinite(prev.y) & jnp.isfinite(prev.theta)
+    px = jnp.where(finite, prev.x, (cols - 1) / 2)
+    py = jnp.where(finite, prev.y, (rows - 1) / 2)
+    pth = jnp.where(finite, prev.theta, 0.0)
+    # snapshot origin (col, row) as in ``extract_snapshot``, clamped so the crop stays inside
+    ox = jnp.clip(jnp.round(px).astype(jnp.int32) - s // 2, 0, pcols - s)
+    oy = jnp.clip(jnp.round(py).astype(jnp.int32) - s // 2, 0, prows - s)
+    snaps = jax.vmap(lambda r, c: jax.lax.dynamic_slice(frame, (r, c), (s, s)))(oy, ox)
+    snaps = snaps.astype(dtype)
+    oxf, oyf = ox.astype(dtype), oy.astype(dtype)
+    rough = Pose(px - oxf, py - oyf, pth)
+    period_in = jnp.where(jnp.isfinite(state.pixel_period) & (state.pixel_period > 0),
+                          state.pixel_period, 8.0).astype(dtype)
+    est = _estimate_batch(snaps, rough, period_in, state.sign.astype(dtype), spec.n_modules,
+                          spec.config)
+
+    mx, my, mth = est.pose.x + oxf, est.pose.y + oyf, est.pose.theta
+    jump = jnp.hypot(mx - px, my - py)
+    turn = jnp.abs(wrap_angle(mth - pth))
+    limit = (spec.jump_fraction * period_in if spec.max_jump is None
+             else jnp.full_like(period_in, spec.max_jump))
+    inside_pred = _code_inside(px, py, pth, period_in, spec.n_modules, spec.margin, rows, cols)
+    inside_new = _code_inside(mx, my, mth, est.pixel_period, spec.n_modules, spec.margin, rows,
+                              cols)
+    weak = jnp.isfinite(state.ref_power) & (
+        est.peak_power < spec.min_power_ratio * state.ref_power)
+    fresh = jnp.where(
+        ~finite | ~inside_pred,
+        LOST_OUT_OF_FRAME,
+        jnp.where(
+            est.status != _ESTIMATE_OK,
+            LOST_ESTIMATE,
+            jnp.where(
+                ~inside_new,
+                LOST_OUT_OF_FRAME,
+                jnp.where(
+                    (jump > limit) | (turn > spec.max_rotation),
+                    LOST_JUMP,
+                    jnp.where(weak, LOST_SIGNAL, TRACK_OK),
+                ),
+            ),
+        ),
+    )
+    status = jnp.where(state.status != TRACK_OK, state.status, fresh).astype(jnp.int32)
+    ok = status == TRACK_OK
+
+    pose = Pose(jnp.where(ok, mx, prev.x), jnp.where(ok, my, prev.y),
+                jnp.where(ok, mth, prev.theta))
+    pixel_period = jnp.where(ok, est.pixel_period, state.pixel_period)
+    ref_power = jnp.where(ok & ~jnp.isfinite(state.ref_power), est.peak_power, state.ref_power)
+    new_state = TrackState(
+        pose=pose,
+        pixel_period=pixel_period,
+        sign=state.sign,
+        marker_id=state.marker_id,
+        status=status,
+        ref_power=ref_power,
+        period=state.period,
+        frame=state.frame + 1,
+    )
+    result = TrackResult(
+        pose=pose,
+        pixel_size=state.period / pixel_period,
+        pixel_period=pixel_period,
+        status=status,
+        estimator_status=est.status,
+        peak_power=est.peak_power,
+        residual_rms=est.residual_rms,
+        jump=jump,
+        reseeded=jnp.zeros(status.shape, bool),
+    )
+    return new_state, result
+
+
+def _traced_step(spec, state, frame):
+    _TRACES[0] += 1  # runs at trace time only
+    return _step(spec, state, frame)
+
+
+@eqx.filter_jit
+def _step_jit(spec, state, frame):
+    return _traced_step(spec, state, frame)
+
+
+@eqx.filter_jit
+def _run_jit(spec, state, frames):
+    return jax.lax.scan(lambda st, fr: _traced_step(spec, st, fr), state, frames)
+
+
+def track_step(spec: TrackSpec, state: TrackState,
+               frame: Shaped[ArrayLike, "rows cols"]) -> tuple[TrackState, TrackResult]:
+    """One tracking step (pure, jit-compiled; one compilation per spec and frame dtype).
+
+    Parameters
+    ----------
+    spec : static shapes and options (:class:`TrackSpec`).
+    state : the state after the previous frame (:class:`TrackState`).
+    frame : (rows, cols) image (DN), uint8/uint16/any integer or float dtype.
+
+    Returns
+    -------
+    ``(new_state, result)``. Never raises for image content: lost markers get a status.
+    """
+    return _step_jit(spec, state, jnp.asarray(frame))
+
+
+def track_run(spec: TrackSpec, state: TrackState,
+              frames: Shaped[ArrayLike, "T rows cols"]) -> tuple[TrackState, TrackResult]:
+    """Track a stack of frames under one ``jax.lax.scan`` (pure, jit-compiled).
+
+    One compilation per spec, number of frames T and frame dtype. Lost markers stay lost for
+    the rest of the stack (nothing can re-detect inside the scan); re-seed them on the host.
+
+    Returns
+    -------
+    ``(final_state, results)`` with results stacked along a leading T axis.
+    """
+    frames = jnp.asarray(frames)
+    if frames.ndim != 3:
+        raise ValueError(f"frames must be a (T, rows, cols) stack, got shape {frames.shape}")
+    return _run_jit(spec, state, frames)
+
+
+def _snapshot_for(marker: Marker) -> int:
+    """The snapshot size ``detect`` picks for a code of this size (rotated, a module of margin)."""
+    module = marker.period / marker.pixel_size / 2
+    side = (marker.n_modules + 2) * module * math.sqrt(2)
+    for s in SNAPSHOT_SIZES:
+        if s >= side:
+            return s
+    return SNAPSHOT_SIZES[-1]
+
+
+def _pixel_period(marker: Marker) -> float:
+    return float(marker.period / marker.pixel_size)
+
+
+def _check_frame(frame, shape) -> np.ndarray | jax.Array:
+    if not hasattr(frame, "shape"):
+        frame = np.asarray(frame)
+    if tuple(frame.shape) != tuple(shape):
+        raise ValueError(f"frame must have shape {tuple(shape)} (rows, cols), got "
+                         f"{tuple(frame.shape)}")
+    dt = np.dtype(frame.dtype)
+    if dt.kind not in "biuf":
+        raise ValueError(f"frame must be a real numeric array, got dtype {dt}")
+    return frame
+
+
+class Tracker:
+    """Jit-compiled frame-to-frame tracking of HP codes, for scripts.
+
+    Parameters
+    ----------
+    markers : markers from :func:`hpjax.detect` on a first frame (those with status "ok" and
+        the tracker's N are used); they seed the marker slots in order.
+    frame_shape : (rows, cols) of every frame (px).
+    n_modules : N of the tracked codes; None: the markers' N (they must agree).
+    snapshot : snapshot size S (px, even, ≥ 16); None: the size ``detect`` uses for these codes.
+    config : options of the fine estimator.
+    max_markers : number of slots M ≥ the number of markers (default: that number); spare
+        slots are empty and are filled by codes that a later re-detection finds.
+    dtype : estimator dtype ("float32"/"float64"); None: JAX's default float.
+    redetect : whether :meth:`update` re-detects lost markers.
+    max_jump, jump_fraction, max_rotation, min_power_ratio, margin : see :class:`TrackSpec`.
+
+    Attributes
+    ----------
+    spec : :class:`TrackSpec` (static shapes and options).
+    state : :class:`TrackState` after the last frame.
+    period : the codes' period λ (physical units).
+    redetections : number of detections run by :meth:`update` and :meth:`redetect`.
+
+    Examples
+    --------
+    >>> tracker = Tracker.from_detection(frames[0], period=6.0)   # doctest: +SKIP
+    >>> for frame in frames:                                        # doctest: +SKIP
+    ...     result = tracker.update(frame)   # one compiled step per frame
+    >>> results = tracker.run(device_frames)  # lax.scan over a (T, rows, cols) stack
+
+    The pure pieces are :func:`track_step` / :meth:`step` and :func:`track_run`.
+    """
+
+    def __init__(
+        self,
+        markers: Sequence[Marker],
+        frame_shape: tuple[int, int],
+        *,
+        n_modules: int | None = None,
+        snapshot: int | None = None,
+        config: EstimatorConfig | None = None,
+        max_markers: int | None = None,
+        dtype=None,
+        redetect: bool = True,
+        max_jump: float | None = None,
+        jump_fraction: float = 0.35,
+        max_rotation: float = 0.1,
+        min_power_ratio: float = 0.25,
+        margin: float = 1.0,
+    ):
+        shape = tuple(int(v) for v in frame_shape)
+        if len(shape) != 2 or min(shape) < 16:
+            raise ValueError(f"frame_shape must be (rows, cols) ≥ 16 px, got {frame_shape!r}")
+        bad = [type(m).__name__ for m in markers if not isinstance(m, Marker)]
+        if bad:
+            raise ValueError(f"markers must be hpjax.Marker objects (from detect), got {bad[0]}")
+        markers = [m for m in markers if m.ok]
+        if n_modules is not None:
+            markers = [m for m in markers if m.n_modules == int(n_modules)]
+        if not markers:
+            raise ValueError("Tracker needs at least one marker with status 'ok'"
+                             + (f" and N = {n_modules}" if n_modules is not None else ""))
+        sizes = sorted({m.n_modules for m in markers})
+        if len(sizes) > 1:
+            raise ValueError(f"markers have several code sizes N = {sizes}; a Tracker tracks one "
+                             "N: pass n_modules=")
+        periods = {float(m.period) for m in markers}
+        if len(periods) > 1:
+            raise ValueError(f"markers were measured with different periods {sorted(periods)}")
+        m_slots = len(markers) if max_markers is None else int(max_markers)
+        if m_slots < 1:
+            raise ValueError(f"max_markers must be ≥ 1, got {max_markers!r}")
+        markers = markers[:m_slots]
+        if snapshot is None:
+            snapshot = max(int(m.quality.get("snapshot", _snapshot_for(m))) for m in markers)
+        if int(snapshot) != snapshot or int(snapshot) < 16 or int(snapshot) % 2:
+            raise ValueError(f"snapshot must be an even size ≥ 16 px, got {snapshot!r}")
+        if max_jump is not None and not max_jump > 0:
+            raise ValueError(f"max_jump must be a positive distance (px) or None, got {max_jump!r}")
+        dtype = jnp.dtype(jnp.result_type(float) if dtype is None else dtype)
+        if not jnp.issubdtype(dtype, jnp.floating):
+            raise ValueError(f"dtype must be a float dtype, got {dtype}")
+        self.spec = TrackSpec(
+            frame_shape=shape,
+            snapshot=int(snapshot),
+            n_markers=m_slots,
+            n_modules=sizes[0],
+            dtype=dtype.name,
+            config=EstimatorConfig() if config is None else config,
+            max_jump=None if max_jump is None else float(max_jump),
+            jump_fraction=float(jump_fraction),
+            max_rotation=float(max_rotation),
+            min_power_ratio=float(min_power_ratio),
+            margin=float(margin),
+        )
+        self.period = periods.pop()
+        self.redetect_lost = bool(redetect)
+        self.redetections = 0
+        self.state = self._seed_state(markers)
+
+    @classmethod
+    def from_detection(
+        cls,
+        first_frame,
+        period: float,
+        *,
+        n_modules: int | None = None,
+        snapshot: int | None = None,
+        config: EstimatorConfig | None = None,
+        max_markers: int | None = None,
+        **options,
+    ) -> Tracker:
+        """Detect the codes in a first frame and track them.
+
+        Parameters
+        ----------
+        first_frame : (rows, cols) image (DN), any numeric dtype.
+        period : the codes' period λ (physical units).
+        snapshot : snapshot size S (px) of the tracker, also used by this detection (and by
+            later re-detections); None: the size ``detect`` picks for the codes found.
+        n_modules, config, max_markers, options : as for :class:`Tracker`.
+
+        ``ValueError`` when no code is measured in the frame.
+        """
+        frame = np.asarray(first_frame)
+        if frame.ndim != 2:
+            raise ValueError(f"first_frame must be a 2-D (rows, cols) image, got shape "
+                             f"{frame.shape}")
+        markers = detect(frame, period, n_modules=n_modules, snapshot=snapshot, config=config)
+        if not any(m.ok for m in markers):
+            raise ValueError("no HP code could be measured in the first frame")
+        return cls(markers, frame.shape, n_modules=n_modules, snapshot=snapshot, config=config,
+                   max_markers=max_markers, **options)
+
+    # -- state -------------------------------------------------------------------------------
+
+    @property
+    def marker_ids(self) -> list[int]:
+        """The ID of each slot (−1: empty)."""
+        return [int(v) for v in np.asarray(self.state.marker_id)]
+
+    def _seed_state(self, markers: Sequence[Marker]) -> TrackState:
+        spec = self.spec
+        m = spec.n_markers
+        rows, cols = spec.frame_shape
+        periods = [_pixel_period(mk) for mk in markers]
+        fill = float(np.median(periods))
+        pose = np.tile([(cols - 1) / 2, (rows - 1) / 2, 0.0], (m, 1))
+        pixel_period = np.full(m, fill)
+        sign = np.ones(m)
+        ids = np.full(m, -1, np.int32)
+        status = np.full(m, EMPTY, np.int32)
+        for i, mk in enumerate(markers):
+            pose[i] = (float(mk.pose.x), float(mk.pose.y), float(mk.pose.theta))
+            pixel_period[i] = periods[i]
+            sign[i] = 1.0 if mk.polarity == "bright" else -1.0
+            ids[i] = mk.id
+            status[i] = TRACK_OK
+        dt = jnp.dtype(spec.dtype)
+        return TrackState(
+            pose=Pose.from_array(jnp.asarray(pose, dt)),
+            pixel_period=jnp.asarray(pixel_period, dt),
+            sign=jnp.asarray(sign, dt),
+            marker_id=jnp.asarray(ids),
+            status=jnp.asarray(status),
+            ref_power=jnp.full((m,), jnp.nan, dt),
+            period=jnp.asarray(self.period, dt),
+            frame=jnp.zeros((), jnp.int32),
+        )
+
+    # -- pure pieces -------------------------------------------------------------------------
+
+    def step(self, state: TrackState, frame) -> tuple[TrackState, TrackResult]:
+        """Pure, jit-compiled step: :func:`track_step` with this tracker's spec."""
+        return track_step(self.spec, state, frame)
+
+    # -- host loop ---------------------------------------------------------------------------
+
+    def update(self, frame, *, redetect: bool | None = None) -> TrackResult:
+        """Track one frame and advance :attr:`state` (one call of the compiled step).
+
+        Parameters
+        ----------
+        frame : (rows, cols) image (DN), numpy or JAX, any real numeric dtype; it is moved to
+            the device as it is and converted there to the estimator dtype, so one compiled
+            step serves every frame dtype.
+        redetect : re-detect lost markers on this frame (default: the tracker's ``redetect``):
+            when a seeded marker is lost, :func:`hpjax.detect` runs on the frame, codes found
+            are matched to lost slots by ID and nearest position (and fill empty slots), and
+            the frame is measured again from the re-seeded state.
+
+        Returns
+        -------
+        :class:`TrackResult` for this frame (``reseeded`` marks the recovered slots).
+        """
+        frame = _check_frame(frame, self.spec.frame_shape)
+        # to the device in its own dtype, converted there: one compiled step for every dtype
+        device_frame = jnp.asarray(frame)
+        if device_frame.dtype != jnp.dtype(self.spec.dtype):
+            device_frame = device_frame.astype(self.spec.dtype)
+        before = self.state
+        state, result = track_step(self.spec, before, device_frame)
+        self.state = state
+        redetect = self.redetect_lost if redetect is None else redetect
+        status = np.asarray(result.status)
+        lost = (status != TRACK_OK) & (status != EMPTY)
+        if redetect and lost.any():
+            # re-seed the previous state's lost slots from a detection, and measure again
+            seeded, slots = self._reseeded(before, state, np.asarray(frame))
+            if slots:
+                state, result = track_step(self.spec, seeded, device_frame)
+                mask = np.zeros(self.spec.n_markers, bool)
+                mask[slots] = True
+                result = eqx.tree_at(lambda r: r.reseeded, result, jnp.asarray(mask))
+                self.state = state
+        return result
+
+    def run(self, frames) -> TrackResult:
+        """Track a (T, rows, cols) stack of frames under one ``jax.lax.scan``; advance the state.
+
+        Lost markers stay lost for the rest of the stack (no re-detection inside the scan);
+        :meth:`redetect` on a later frame re-seeds them. One compilation per stack length T
+        and frame dtype. Returns the results stacked along a leading T axis.
+        """
+        if not hasattr(frames, "shape"):
+            frames = np.asarray(frames)
+        if frames.ndim != 3 or tuple(frames.shape[1:]) != self.spec.frame_shape:
+            raise ValueError(f"frames must be a (T, {self.spec.frame_shape[0]}, "
+                             f"{self.spec.frame_shape[1]}) stack, got shape {frames.shape}")
+        self.state, results = track_run(self.spec, self.state, frames)
+        return results
+
+    def __repr__(self) -> str:
+        s = self.spec
+        return (f"Tracker(ids={self.marker_ids}, frame_shape={s.frame_shape}, "
+                f"snapshot={s.snapshot}, n_modules={s.n_modules}, dtype={s.dtype}, "
+                f"frame={int(self.state.frame)})")
+
+    def redetect(self, frame) -> list[int]:
+        """Run :func:`hpjax.detect` on ``frame`` and re-seed the lost (and empty) slots.
+
+        Found codes are matched to lost slots by ID, nearest to the slot's last good pose;
+        codes that are already tracked are left alone; spare codes fill empty slots. The
+        re-seeded slots take the detected pose, which refers to ``frame``: track the next
+        frame from there. Returns the re-seeded slot indices.
+        """
+        frame = _check_frame(frame, self.spec.frame_shape)
+        self.state, slots = self._reseeded(self.state, self.state, np.asarray(frame))
+        return slots
+
+    def _reseeded(self, base: TrackState, current: TrackState, image: np.ndarray):
+        """``base`` with its lost/empty slots (as of ``current``) re-seeded from a detection."""
+        self.redetections += 1
+        spec = self.spec
+        found = [m for m in detect(image, self.period, n_modules=spec.n_modules,
+                                   snapshot=spec.snapshot, config=spec.config)
+                 if m.ok and m.n_modules == spec.n_modules]
+        status = np.asarray(current.status)
+        ids = np.asarray(current.marker_id)
+        xy = np.stack([np.asarray(current.pose.x), np.asarray(current.pose.y)], axis=-1)
+        used = set()
+        # codes already tracked (same ID near a tracked slot) are not candidates
+        for i in np.flatnonzero(status == TRACK_OK):
+            near = [(np.hypot(*(np.array([float(m.pose.x), float(m.pose.y)]) - xy[i])), j)
+                    for j, m in enumerate(found) if m.id == ids[i] and j not in used]
+            if near:
+                d, j = min(near)
+                if d < 2 * float(np.asarray(current.pixel_period)[i]):
+                    used.add(j)
+        lost = [i for i in range(spec.n_markers) if status[i] not in (TRACK_OK, EMPTY)]
+        pairs = sorted(
+            (np.hypot(float(m.pose.x) - xy[i, 0], float(m.pose.y) - xy[i, 1]), i, j)
+            for i in lost for j, m in enumerate(found) if m.id == ids[i]
+        )
+        assign: dict[int, int] = {}
+        for _, i, j in pairs:
+            if i not in assign and j not in used:
+                assign[i] = j
+                used.add(j)
+        spare = [j for j in range(len(found)) if j not in used]
+        for i in range(spec.n_markers):
+            if status[i] == EMPTY and spare:
+                assign[i] = spare.pop(0)
+        if not assign:
+            return base, []
+        slots = sorted(assign)
+        dt = jnp.dtype(spec.dtype)
+        idx = jnp.asarray(slots)
+
+        def col(values, dtype=dt):
+            return jnp.asarray(values, dtype)
+
+        ms = [found[assign[i]] for i in slots]
+        new = TrackState(
+            pose=Pose(base.pose.x.at[idx].set(col([float(m.pose.x) for m in ms])),
+                      base.pose.y.at[idx].set(col([float(m.pose.y) for m in ms])),
+                      base.pose.theta.at[idx].set(col([float(m.pose.theta) for m in ms]))),
+            pixel_period=base.pixel_period.at[idx].set(col([_pixel_period(m) for m in ms])),
+            sign=base.sign.at[idx].set(col([1.0 if m.polarity == "bright" else -1.0
+                                            for m in ms])),
+            marker_id=base.marker_id.at[idx].set(col([m.id for m in ms], jnp.int32)),
+            status=base.status.at[idx].set(TRACK_OK),
+            ref_power=base.ref_power.at[idx].set(jnp.nan),
+            period=base.period,
+            frame=base.frame,
+        )
+        return new, slots
