@@ -17,6 +17,13 @@ from .estimate import relative_pose as relative_pose
 from .layout import HPCode as HPCode
 from .render import Camera as Camera
 from .render import render as render
+from .track import TRACK_STATUS_NAMES as TRACK_STATUS_NAMES
+from .track import Tracker as Tracker
+from .track import TrackResult as TrackResult
+from .track import TrackSpec as TrackSpec
+from .track import TrackState as TrackState
+from .track import track_run as track_run
+from .track import track_step as track_step
 
 try:
     __version__ = version("hpjax")
