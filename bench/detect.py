@@ -1,0 +1,100 @@
+"""Benchmark: ``hpjax.detect`` on a full camera frame with two codes, against one 2-D FFT.
+
+``python bench/detect.py`` builds a 2456×2054 px 12-bit image (the size of the real
+``Image96.png``) holding two ``HPCode(33, 15.0)`` codes (IDs 0 and 1) at pixel size 1 µm/px
+(15 px period, σ_PSF = 1.2 px), rotated by about −87° as in that image: each code is rendered in
+float32 on a 600×600 crop and pasted into a flat background, then shot + read noise (gain
+2 e⁻/DN, 8 DN) and 12-bit rounding are applied to the whole frame with numpy (one render of the
+full frame would take minutes on a CPU). It times the first ``detect`` call (which compiles
+the fine estimator) apart from the steady-state calls (best of ``--repeats``), and one
+512×512 complex FFT (complex128: detect measures in float64 when x64 is on, as here) in the
+same run, and prints the ratios detect / FFT. No thresholds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)  # a script may: detect then works in float64
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+import hpjax  # noqa: E402
+
+SHAPE = (2054, 2456)  # rows, cols
+CROP = 600
+PERIOD = 15.0
+TRUTH = ((820.37, 1012.81, -1.5184), (1650.62, 1040.19, -1.5443))  # x, y (px), θ (rad)
+IDS = (0, 1)
+BACKGROUND, CONTRAST, GAIN, READ_NOISE, FULL_SCALE = 300.0, 1500.0, 2.0, 8.0, 4095
+
+
+def build_image(seed: int = 0):
+    """The noisy frame (float64, 12-bit integer values) and the render time (s)."""
+    f = lambda v: jnp.asarray(v, jnp.float32)
+    camera = hpjax.Camera((CROP, CROP), pixel_size=f(1.0), psf_sigma=f(1.2),
+                          background=f(0.0), contrast=f(CONTRAST))
+    clean = np.full(SHAPE, BACKGROUND)
+    t = time.perf_counter()
+    for (x, y, th), marker_id in zip(TRUTH, IDS, strict=True):
+        ox, oy = round(x) - CROP // 2, round(y) - CROP // 2
+        local = hpjax.Pose(f(x - ox), f(y - oy), f(th))
+        crop = np.asarray(hpjax.render(hpjax.HPCode(33, PERIOD, marker_id), local, camera))
+        clean[oy : oy + CROP, ox : ox + CROP] += crop
+    t_render = time.perf_counter() - t
+    rng = np.random.default_rng(seed)
+    noisy = clean + rng.standard_normal(SHAPE) * np.sqrt(READ_NOISE**2 + clean / GAIN)
+    return np.clip(np.rint(noisy), 0, FULL_SCALE), t_render
+
+
+def _timed(fn, *args):
+    t = time.perf_counter()
+    out = jax.block_until_ready(fn(*args))
+    return time.perf_counter() - t, out
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=3, help="steady-state calls (best kept)")
+    args = parser.parse_args(argv)
+    print(f"hpjax {hpjax.__version__}, jax {jax.__version__}, devices {jax.devices()}")
+    image, t_render = build_image()
+    print(f"{SHAPE[1]}×{SHAPE[0]} px 12-bit frame, 2 × HPCode(33, {PERIOD:g}) (IDs 0, 1), "
+          f"pixel size 1, σ 1.2 px, shot + read noise; crops rendered in {t_render:.1f} s")
+
+    detect = lambda img: hpjax.detect(img, period=PERIOD)
+    t_first, markers = _timed(detect, image)
+    steady = [_timed(detect, image)[0] for _ in range(max(1, args.repeats))]
+    t_steady = min(steady)
+
+    z = jax.random.normal(jax.random.key(2), (512, 512), jnp.float64).astype(jnp.complex128)
+    fft = jax.jit(jnp.fft.fft2).lower(z).compile()
+    jax.block_until_ready(fft(z))  # warm-up
+    fft_times = []
+    t0 = time.perf_counter()
+    while len(fft_times) < 200 and (len(fft_times) < 5 or time.perf_counter() - t0 < 1.0):
+        fft_times.append(_timed(fft, z)[0])
+    t_fft = min(fft_times)
+
+    print(f"{'call':12} {'detect s':>9} {'fft512 ms':>10} {'detect/fft':>11}")
+    print(f"{'first':12} {t_first:9.3f} {t_fft * 1e3:10.3f} {t_first / t_fft:11.0f}")
+    print(f"{'steady':12} {t_steady:9.3f} {t_fft * 1e3:10.3f} {t_steady / t_fft:11.0f}"
+          f"   (best of {len(steady)}: {', '.join(f'{s:.2f}' for s in steady)} s)")
+    truth = dict(zip(IDS, TRUTH, strict=True))
+    for m in markers:
+        line = f"  marker id {m.id} {m.status}: x {float(m.pose.x):.4f}, y {float(m.pose.y):.4f}"
+        if m.id in truth and m.ok:
+            tx, ty, _ = truth[m.id]
+            line += (f"  (error {float(m.pose.x) - tx:+.1e}, {float(m.pose.y) - ty:+.1e} px; "
+                     f"snapshot {int(m.quality['snapshot'])})")
+        print(line)
+    if sorted(m.id for m in markers if m.ok) != sorted(IDS):
+        print("  warning: not every code was measured")
+
+
+if __name__ == "__main__":
+    main()
