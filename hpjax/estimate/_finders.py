@@ -60,28 +60,30 @@ def _despeckle(binary: np.ndarray, size: int) -> np.ndarray:
 
 def _finders_in(binary: np.ndarray, polarity: str, min_module: float, max_module: float):
     labels = measure.label(binary, connectivity=2)
-    props = measure.regionprops(labels)
-    out = []
+    areas = np.bincount(labels.ravel())
     min_area = 24 * min_module**2 * 0.5
     max_filled = 49 * max_module**2 * 1.5
-    for p in props:
-        if p.area < min_area or p.euler_number != 0:
-            continue
-        filled = p.area_filled
-        if filled > max_filled:
-            continue
-        ring_frac = p.area / filled
-        if not 0.25 < ring_frac < 0.8:
-            continue
+    # region properties only for rings of a plausible area (cheap bincount first): clutter
+    # and noise make tens of thousands of components
+    ring_labels = np.flatnonzero((areas >= min_area) & (areas <= max_filled))
+    ring_labels = ring_labels[ring_labels > 0]
+    candidates = np.where(np.isin(labels, ring_labels), labels, 0)
+    out = []
+    for p in measure.regionprops(candidates):
         r0, c0, r1, c1 = p.bbox
         h, w = r1 - r0, c1 - c0
         if not 0.5 < h / w < 2.0:
+            continue
+        filled = p.area_filled
+        if filled > max_filled or filled <= p.area:  # no hole
+            continue
+        ring_frac = p.area / filled
+        if not 0.25 < ring_frac < 0.8 or p.euler_number != 0:
             continue
         # a square ring: its filled region is convex
         filled_img = p.image_filled
         if filled / p.area_convex < 0.7:
             continue
-        cy, cx = p.centroid  # of the ring; the filled centroid below is better
         fy, fx = np.argwhere(filled_img).mean(axis=0) + (r0, c0)
         iy, ix = int(round(fy)), int(round(fx))
         if not (0 <= iy < labels.shape[0] and 0 <= ix < labels.shape[1]):
@@ -89,14 +91,14 @@ def _finders_in(binary: np.ndarray, polarity: str, min_module: float, max_module
         core_label = labels[iy, ix]
         if core_label == 0 or core_label == p.label:
             continue
-        core = props[core_label - 1]
-        core_frac = core.area / filled
+        core_frac = areas[core_label] / filled
         if not 0.05 < core_frac < 0.45:
             continue
         # a threshold bias δ grows the outer side (7m + 2δ) and shrinks the hole (5m − 2δ):
         # their mean side, 6m, does not depend on it
         module = (math.sqrt(filled) + math.sqrt(max(filled - p.area, 0.0))) / 12.0
-        ky, kx = core.centroid
+        window = labels[r0:r1, c0:c1] == core_label
+        ky, kx = np.argwhere(window).mean(axis=0) + (r0, c0)
         if math.hypot(ky - fy, kx - fx) > module:
             continue
         if not min_module <= module <= max_module:
