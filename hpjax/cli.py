@@ -184,7 +184,8 @@ def _build_parser() -> _Parser:
             "examples:\n"
             "  hpjax detect image.png --period 20 --overlay out.png\n"
             "  hpjax detect frames/ --period 15.5 --n-modules 33 --format csv --out poses.csv\n"
-            "  hpjax detect cam12bit.tif --period 8 --bits 12 --format json"
+            "  hpjax detect cam12bit.tif --period 8 --bits 12 --format json\n"
+            "  hpjax detect image.png --period 20 --refine"
         ),
     )
     p.add_argument("images", nargs="+", metavar="IMAGE", help="image file(s), folder or glob")
@@ -203,6 +204,11 @@ def _build_parser() -> _Parser:
                         "get the frame name appended)")
     p.add_argument("--bits", type=_integer(1, 16), default=None, metavar="B",
                    help="data bits of integer images (12 for 12-bit data in 16-bit files)")
+    p.add_argument("--refine", action="store_true",
+                   help="refine each marker by maximum likelihood against the renderer "
+                        "(fits pose, pixel size, background, contrast and PSF sigma; slower)")
+    p.add_argument("--psf", type=_positive, default=1.0, metavar="SIGMA",
+                   help="starting PSF sigma (px) for --refine")
     p.set_defaults(func=_cmd_detect)
 
     # -- render ----------------------------------------------------------------------------
@@ -573,6 +579,25 @@ def _draw_overlay(path: Path, image, markers, title: str) -> None:
     fig.savefig(path, dpi=dpi)
 
 
+def _refine_markers(image, markers, psf_sigma):
+    """``hpjax.refine`` with a camera whose read noise is estimated from the image itself."""
+    import numpy as np
+
+    import hpjax
+    from hpjax.estimate._detect import as_gray_image
+    from hpjax.estimate._finders import noise_to_range
+
+    img = as_gray_image(image)
+    lo, hi = np.percentile(img, [1, 99])
+    noise = noise_to_range(img) * (hi - lo)
+    ok = [m for m in markers if m.ok]
+    if not ok:
+        return markers
+    cam = hpjax.Camera(img.shape, pixel_size=ok[0].pixel_size, psf_sigma=psf_sigma,
+                       polarity=ok[0].polarity, read_noise=noise if noise > 0 else 1.0)
+    return hpjax.refine(img, markers, cam)
+
+
 def _cmd_detect(args) -> int:
     import hpjax
     from hpjax.io import iter_frames, write_csv, write_json
@@ -596,6 +621,8 @@ def _cmd_detect(args) -> int:
     for frame in frames:
         markers = hpjax.detect(frame.image, period=args.period, n_modules=args.n_modules,
                                polarity=args.polarity)
+        if args.refine and markers:
+            markers = _refine_markers(frame.image, markers, args.psf)
         results.append((frame, markers))
     elapsed = time.perf_counter() - t0
     rows = [{"file": frame.file, **m.as_dict()} for frame, markers in results for m in markers]

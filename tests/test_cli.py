@@ -107,6 +107,19 @@ def test_render_detect_round_trip_csv_json_overlay(capsys, scene, tmp_path):
     assert drawn.ndim == 3 and drawn.shape[0] > 100
 
 
+def test_detect_refine(capsys, scene):
+    """--refine: ML refinement of the detected markers (the 12-bit rounding is the only
+    noise here, so the refined poses stay within 1e-3 px of the truth)."""
+    code, out, err = _run(capsys, "detect", scene, "--period", 6.0, "--refine",
+                          "--format", "json")
+    assert code == 0, err
+    by_id = {int(r["id"]): r for r in json.loads(out)}
+    for (x, y, th), i in zip(POSES, IDS, strict=True):
+        r = by_id[i]
+        assert r["refine_status"] == "converged"
+        assert abs(float(r["x"]) - x) < 1e-3 and abs(float(r["y"]) - y) < 1e-3
+
+
 def test_detect_table_several_images(capsys, scene, tmp_path):
     copy = tmp_path / "copy.png"
     copy.write_bytes(scene.read_bytes())
