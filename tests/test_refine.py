@@ -186,7 +186,8 @@ def test_host_boundary_errors(clean_image):
         refine(clean_image[:60], [_marker(TRUE)], CAM)
     with pytest.raises(ValueError, match="2-D"):
         refine(clean_image[None], [_marker(TRUE)], CAM)
-    with pytest.raises(ValueError, match="Marker"):
+    # the tests' run-time type checker (jaxtyping, a TypeError) may answer before refine does
+    with pytest.raises((ValueError, TypeError), match="Marker"):
         refine(clean_image, [TRUE], CAM)
     with pytest.raises(ValueError, match="max_steps"):
         refine(clean_image, [_marker(TRUE)], CAM, max_steps=0)
