@@ -118,6 +118,7 @@ def test_detect_refine(capsys, scene):
         r = by_id[i]
         assert r["refine_status"] == "converged"
         assert abs(float(r["x"]) - x) < 1e-3 and abs(float(r["y"]) - y) < 1e-3
+        assert abs(_angle_diff(float(r["theta"]), th)) < 1e-5
 
 
 def test_detect_table_several_images(capsys, scene, tmp_path):

@@ -1,6 +1,5 @@
 """detect(): rendered scenes with known truth, real microscope images, and bad input."""
 
-import jax.numpy as jnp
 import numpy as np
 import pytest
 from skimage import filters
