@@ -22,6 +22,7 @@ jax.config.update("jax_enable_x64", True)  # a script may: detect then works in 
 
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+from _timing import fft_seconds, timed  # noqa: E402
 
 import hpjax  # noqa: E402
 
@@ -51,12 +52,6 @@ def build_image(seed: int = 0):
     return np.clip(np.rint(noisy), 0, FULL_SCALE), t_render
 
 
-def _timed(fn, *args):
-    t = time.perf_counter()
-    out = jax.block_until_ready(fn(*args))
-    return time.perf_counter() - t, out
-
-
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=3, help="steady-state calls (best kept)")
@@ -67,18 +62,11 @@ def main(argv=None) -> None:
           f"pixel size 1, σ 1.2 px, shot + read noise; crops rendered in {t_render:.1f} s")
 
     detect = lambda img: hpjax.detect(img, period=PERIOD)
-    t_first, markers = _timed(detect, image)
-    steady = [_timed(detect, image)[0] for _ in range(max(1, args.repeats))]
+    t_first, markers = timed(detect, image)
+    steady = [timed(detect, image)[0] for _ in range(max(1, args.repeats))]
     t_steady = min(steady)
 
-    z = jax.random.normal(jax.random.key(2), (512, 512), jnp.float64).astype(jnp.complex128)
-    fft = jax.jit(jnp.fft.fft2).lower(z).compile()
-    jax.block_until_ready(fft(z))  # warm-up
-    fft_times = []
-    t0 = time.perf_counter()
-    while len(fft_times) < 200 and (len(fft_times) < 5 or time.perf_counter() - t0 < 1.0):
-        fft_times.append(_timed(fft, z)[0])
-    t_fft = min(fft_times)
+    t_fft = fft_seconds(512, jnp.float64)
 
     print(f"{'call':12} {'detect s':>9} {'fft512 ms':>10} {'detect/fft':>11}")
     print(f"{'first':12} {t_first:9.3f} {t_fft * 1e3:10.3f} {t_first / t_fft:11.0f}")

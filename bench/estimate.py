@@ -34,6 +34,7 @@ jax.config.update("jax_enable_x64", True)  # a script may: float64 is measured a
 
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+from _timing import fft_seconds, timed  # noqa: E402
 
 import hpjax  # noqa: E402
 
@@ -73,12 +74,6 @@ def make_batch(images, truth, size: int, batch: int, dtype, rng):
     return args, t
 
 
-def _timed(fn, *args):
-    t = time.perf_counter()
-    out = jax.block_until_ready(fn(*args))
-    return time.perf_counter() - t, out
-
-
 def bench(images, truth, size: int, dtype: str, batch: int, repeats: int, budget: float,
           seed: int = 1) -> dict:
     rng = np.random.default_rng(seed)
@@ -94,7 +89,7 @@ def bench(images, truth, size: int, dtype: str, batch: int, repeats: int, budget
     spent = time.perf_counter()
     times = []
     while len(times) < repeats:
-        dt, out = _timed(est, *args)
+        dt, out = timed(est, *args)
         times.append(dt)
         if time.perf_counter() - spent + dt > budget:
             break
@@ -103,15 +98,7 @@ def bench(images, truth, size: int, dtype: str, batch: int, repeats: int, budget
     status = np.asarray(out.status)
     err = np.hypot(np.asarray(out.pose.x) - t[:, 0], np.asarray(out.pose.y) - t[:, 1])
 
-    cdt = jnp.complex64 if np.dtype(dtype) == np.float32 else jnp.complex128
-    z = jax.random.normal(jax.random.key(2), (size, size), jnp.dtype(dtype)).astype(cdt)
-    fft = jax.jit(jnp.fft.fft2).lower(z).compile()
-    jax.block_until_ready(fft(z))  # warm-up
-    fft_times = []
-    t0 = time.perf_counter()
-    while len(fft_times) < 200 and (len(fft_times) < 5 or time.perf_counter() - t0 < 1.0):
-        fft_times.append(_timed(fft, z)[0])
-    t_fft = min(fft_times)
+    t_fft = fft_seconds(size, dtype)
     return dict(size=size, dtype=dtype, batch=batch, t=t_est, n=len(times), first=times[0],
                 compile=compile_s, fft=t_fft, ok=int((status == 0).sum()),
                 err=float(np.median(err[status == 0])) if (status == 0).any() else float("nan"))
