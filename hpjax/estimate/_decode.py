@@ -38,13 +38,12 @@ def module_levels(image, n_modules, x, y, theta, module_px, samples: int = 5) ->
     return sample_bilinear(image, px, py).mean(axis=(2, 3))
 
 
-def read_grid(image, n_modules, x, y, theta, module_px, polarity):
-    """Dot-coloured modules (N×N bool) read at a pose, and each module's margin (0…1).
+def read_grid(levels: np.ndarray, n_modules: int, polarity: str):
+    """Dot-coloured modules (N×N bool) from :func:`module_levels`, and each module's margin.
 
     The threshold is midway between the medians of the expected dot and background modules of
     an ID-0 layout (the ID row excluded); the margin is |level − threshold| / half-contrast.
     """
-    levels = module_levels(image, n_modules, x, y, theta, module_px)
     if polarity == "dark":
         levels = -levels
     expected = HPCode(n_modules).modules
@@ -73,7 +72,7 @@ def decode(image, n_modules, x, y, theta, module_px, polarity):
     excluded, that agree with the layout. ``(-1, 0.0, 0.0)`` when the grid cannot be read.
     """
     levels = module_levels(image, n_modules, x, y, theta, module_px)
-    grid, _ = read_grid(image, n_modules, x, y, theta, module_px, polarity)
+    grid, _ = read_grid(levels, n_modules, polarity)
     if grid is None:
         return -1, 0.0, 0.0
     if polarity == "dark":
