@@ -74,12 +74,15 @@ class Frame:
     ----------
     index : position in the sequence, from 0.
     file : the file it came from; ``"stack.tif#3"`` for page 3 (from 0) of a multi-page TIFF.
-    image : the image (see :func:`read_image` for dtype and gray conversion).
+    image : the image (see :func:`read_image` for dtype and gray conversion); None when it
+        could not be read (only with ``iter_frames(..., errors="keep")``).
+    error : None, or the one-line reason the frame could not be read.
     """
 
     index: int
     file: str
-    image: np.ndarray
+    image: np.ndarray | None
+    error: str | None = None
 
 
 # -- helpers --------------------------------------------------------------------------------
@@ -367,22 +370,40 @@ def _resolve(source) -> list[Path]:
     return files
 
 
-def _page_count(path: Path) -> int:
-    if _sniff(path) != "tiff":
-        return 1
-    with _open_tiff(path) as tif:
-        return len(tif.pages)
+def _page_count(path: Path, errors: str = "raise") -> int:
+    try:
+        if _sniff(path) != "tiff":
+            return 1
+        with _open_tiff(path) as tif:
+            return len(tif.pages)
+    except ImageReadError:
+        if errors == "raise":
+            raise
+        return 1  # an unreadable file is one (bad) frame
 
 
-def count_frames(source: str | os.PathLike | Sequence[str | os.PathLike]) -> int:
-    """Number of frames :func:`iter_frames` yields, without decoding the images."""
-    return sum(_page_count(f) for f in _resolve(source))
+def _check_errors(errors: str) -> None:
+    if errors not in ("raise", "keep"):
+        raise ValueError(f"errors must be 'raise' or 'keep', got {errors!r}")
+
+
+def count_frames(source: str | os.PathLike | Sequence[str | os.PathLike],
+                 errors: str = "raise") -> int:
+    """Number of frames :func:`iter_frames` yields, without decoding the images.
+
+    ``errors="keep"`` counts an unreadable file as one frame, as ``iter_frames`` yields it.
+    """
+    _check_errors(errors)
+    return sum(_page_count(f, errors) for f in _resolve(source))
 
 
 def iter_frames(
     source: str | os.PathLike | Sequence[str | os.PathLike],
     bits: int | None = None,
     gray: bool = True,
+    *,
+    start: int = 0,
+    errors: str = "raise",
 ) -> Iterator[Frame]:
     """Iterate over the frames of an image sequence.
 
@@ -393,28 +414,53 @@ def iter_frames(
         ``frame10``; other files ignored); a glob pattern (matches filtered and sorted the same
         way); or a list of files, in the given order.
     bits, gray : as in :func:`read_image`, for every frame.
+    start : index of the first frame to yield; earlier frames are skipped without decoding
+        (a TIFF's pages are counted, not read).
+    errors : ``"raise"``: an unreadable frame raises :class:`ImageReadError` (and ends the
+        iteration); ``"keep"``: it is yielded as a :class:`Frame` with ``image=None`` and its
+        ``error``, and the iteration goes on (an unreadable file counts as one frame).
 
     Returns
     -------
     An iterator of :class:`Frame`. The source is resolved at the call (so a missing file or an
     empty folder raises :class:`ImageReadError` at once); each image is decoded when reached.
     """
+    _check_errors(errors)
+    if isinstance(start, bool) or not isinstance(start, (int, np.integer)) or start < 0:
+        raise ValueError(f"start must be an integer ≥ 0, got {start!r}")
     files = _resolve(source)
+
+    def decoded(index: int, name: str, f: Path, tif, page: int) -> Frame:
+        try:
+            raster = _read_raster(f) if tif is None else _tiff_page(tif, page, f)
+            return Frame(index, name, _finish(raster, bits, gray, name))
+        except ImageReadError as err:
+            if errors == "raise":
+                raise
+            return Frame(index, name, None, str(err))
 
     def frames() -> Iterator[Frame]:
         index = 0
         for f in files:
-            if _sniff(f) != "tiff":
-                yield Frame(index, str(f), _finish(_read_raster(f), bits, gray, f))
+            try:
+                tif = _open_tiff(f) if _sniff(f) == "tiff" else None
+            except ImageReadError as err:
+                if errors == "raise":
+                    raise
+                if index >= start:
+                    yield Frame(index, str(f), None, str(err))
                 index += 1
                 continue
-            with _open_tiff(f) as tif:
+            if tif is None:
+                if index >= start:
+                    yield decoded(index, str(f), f, None, 0)
+                index += 1
+                continue
+            with tif:
                 n = len(tif.pages)
-                for k in range(n):
-                    name = f"{f}#{k}" if n > 1 else str(f)
-                    image = _finish(_tiff_page(tif, k, f), bits, gray, name)
-                    yield Frame(index, name, image)
-                    index += 1
+                for k in range(max(0, start - index), n):
+                    yield decoded(index + k, f"{f}#{k}" if n > 1 else str(f), f, tif, k)
+                index += n
 
     return frames()
 
