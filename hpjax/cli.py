@@ -1,4 +1,4 @@
-"""The ``hpjax`` command (also ``python -m hpjax``): demo, detect, render, export, study.
+"""The ``hpjax`` command (also ``python -m hpjax``): demo, detect, track, render, export, study.
 
 Every subcommand has its own ``--help`` with an example. Exit status: 0 on success, 2 for a
 user error (bad option, missing or unreadable file, unknown study, …) with one line on stderr
@@ -210,6 +210,62 @@ def _build_parser() -> _Parser:
     p.add_argument("--psf", type=_positive, default=1.0, metavar="SIGMA",
                    help="starting PSF sigma (px) for --refine")
     p.set_defaults(func=_cmd_detect)
+
+    # -- track -----------------------------------------------------------------------------
+    p = sub.add_parser(
+        "track", help="track HP codes through an image sequence into a CSV table",
+        formatter_class=_Formatter,
+        description=(
+            "Track the HP codes of an image sequence: a folder of frames (natural order:\n"
+            "frame2 before frame10), a multi-page TIFF, a glob or several image files. The\n"
+            "first frame with a code is measured by the full detector; every later frame by\n"
+            "the jit-compiled tracker, seeded by the previous poses (a lost code is\n"
+            "re-detected on that frame). One row per frame and code, written and flushed as\n"
+            "each frame finishes: frame, file, id, x, y (px), theta (rad), pixel_size, x_phys,\n"
+            "y_phys (period units), status ('ok' when measured), peak_power, residual_rms,\n"
+            "jump (px), detected, and rel_u, rel_v, rel_theta: the pose of the code in the\n"
+            "axes of the --reference code. A frame that cannot be read or measured gets a\n"
+            "row with its status (unreadable, bad-frame, no-code, jump, signal-lost, …) and\n"
+            "the run goes on. At the end: a summary (per-code std over the run, frames with\n"
+            "problems) and, with --plot, a PNG of x, y, θ and the relative pose per frame.\n"
+            "\n"
+            "An interrupted run (Ctrl-C, killed) keeps every finished frame; --resume goes on\n"
+            "after the last complete one, restoring the tracker from OUT.resume.json, so the\n"
+            "final table equals that of an uninterrupted run."
+        ),
+        epilog=(
+            "examples:\n"
+            "  hpjax track frames/ --period 8 --out poses.csv --plot poses.png\n"
+            "  hpjax track stack.tif --period 15.5 --bits 12 --reference 3\n"
+            "  hpjax track frames/ --period 8 --out poses.csv --resume   # after an interruption"
+        ),
+    )
+    p.add_argument("sources", nargs="+", metavar="SOURCE",
+                   help="folder, multi-page TIFF, glob or image file(s), tracked in order")
+    p.add_argument("--period", type=_positive, required=True, metavar="P",
+                   help="dot period of the codes in physical units (µm)")
+    p.add_argument("--out", type=Path, default=Path("poses.csv"), metavar="FILE",
+                   help="results table")
+    p.add_argument("--format", choices=("csv", "jsonl"), default=None,
+                   help="csv, or jsonl (one JSON object per row) (default: jsonl for a .jsonl "
+                        "--out, else csv)")
+    p.add_argument("--reference", type=_integer(0), default=None, metavar="ID",
+                   help="code whose axes the relative poses are given in (default: the "
+                        "smallest ID tracked)")
+    p.add_argument("--plot", type=Path, default=None, metavar="PNG",
+                   help="plot x, y, θ and the relative pose versus frame")
+    p.add_argument("--resume", action="store_true",
+                   help="continue an interrupted run of the same --out (no duplicated rows)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an existing --out instead of refusing")
+    p.add_argument("--bits", type=_integer(1, 16), default=None, metavar="B",
+                   help="data bits of integer images (12 for 12-bit data in 16-bit files)")
+    p.add_argument("--n-modules", type=_n_modules, default=None, metavar="N",
+                   help="track only codes of N modules (default: the codes found)")
+    p.add_argument("--polarity", choices=("bright", "dark"), default=None,
+                   help="search only bright (or dark) dots (default: both)")
+    p.add_argument("--snapshot", type=_integer(16), default=None, help=argparse.SUPPRESS)
+    p.set_defaults(func=_cmd_track)
 
     # -- render ----------------------------------------------------------------------------
     p = sub.add_parser(
@@ -664,6 +720,56 @@ def _cmd_detect(args) -> int:
             raise UserError(
                 f"no HP code found in '{empty[0]}'{more} with --period {args.period:g}: no "
                 "overlay written for it (check --period, --polarity, --n-modules)")
+    return 0
+
+
+# ------------------------------------------------------------------------------------------
+# track
+# ------------------------------------------------------------------------------------------
+def _cmd_track(args) -> int:
+    from hpjax._track_run import TrackingRun, checkpoint_path, plot_rows, read_rows, summarize
+
+    fmt = args.format or ("jsonl" if args.out.suffix.lower() == ".jsonl" else "csv")
+    _check_output(args.out, "--out")
+    _check_output(args.plot, "--plot")
+    if args.plot is not None and args.plot.suffix.lower() != ".png":
+        raise UserError(f"--plot writes a PNG, not '{args.plot.name}'")
+    if args.resume and args.overwrite:
+        raise UserError("--resume and --overwrite exclude each other")
+    if args.out.exists() and not (args.resume or args.overwrite):
+        raise UserError(f"'{args.out}' exists: add --resume to continue that run or "
+                        "--overwrite to replace it")
+    job = TrackingRun(args.sources, args.period, args.out, fmt=fmt, reference=args.reference,
+                      n_modules=args.n_modules, polarity=args.polarity, bits=args.bits,
+                      snapshot=args.snapshot, resume=args.resume)
+    if job.resumed:
+        print(f"resuming {args.out} at frame {job.start} of {job.n_frames} "
+              f"({job.rows_written} rows kept)")
+    for note in job.notes:
+        print(f"  note: {note}")
+    try:
+        report = job.run(progress=True)
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted after frame {job.last_frame}: {job.rows_written} rows kept "
+              f"in {args.out}; continue with the same command and --resume", file=sys.stderr)
+        return 130
+    rows = read_rows(args.out, fmt)
+    summary = summarize(rows)
+    names = " ".join(args.sources)
+    if report.frames_done == 0:
+        print(f"nothing to track: all {job.n_frames} frames of {names} are in {args.out}")
+    else:
+        print(f"tracked frames {report.first_frame}…{report.last_frame} of {names} in "
+              f"{report.elapsed:.1f} s ({report.fps:.2f} frames/s, the first frame compiles); "
+              f"wrote {args.out} ({fmt}; checkpoint {checkpoint_path(args.out).name})")
+    print(summary.text())
+    if not any(m.n_ok for m in summary.markers):
+        raise UserError(f"no HP code found in any of the {job.n_frames} frame(s) of {names} "
+                        f"with --period {args.period:g} (check --period, --polarity, "
+                        "--n-modules)")
+    if args.plot is not None:
+        plot_rows(rows, args.plot, title=f"hpjax track {names} (period {args.period:g})")
+        print(f"wrote plot {args.plot}")
     return 0
 
 

@@ -1,0 +1,689 @@
+"""Tracking an image sequence into a results file, resumably: the engine of ``hpjax track``.
+
+:class:`TrackingRun` reads the frames of one or more sources (folders, multi-page TIFFs, image
+files; :func:`hpjax.io.iter_frames` with ``errors="keep"``), measures the first frame that holds
+a code with the full :func:`hpjax.detect`, and every later frame with :meth:`Tracker.update`
+(one compiled step per frame; a lost code is re-detected on that frame). It writes one row per
+frame and tracked marker (:data:`COLUMNS`) and flushes the file after every frame.
+
+Resuming
+--------
+After each frame a small checkpoint ``<out>.resume.json`` is replaced atomically: the last
+complete frame, the byte size of the results file at that point, the run's settings and the
+tracker's full state. ``resume=True`` truncates the results file to that size (dropping a
+partly written frame), restores the tracker exactly and goes on with the next frame, so the
+final file is byte-for-byte the one an uninterrupted run writes. Without a usable checkpoint it
+drops the rows of the last frame in the file (it may be incomplete) and re-seeds by detecting on
+that frame.
+
+Rows whose frame could not be measured carry a status instead of a pose: ``unreadable`` (the
+image could not be decoded; the reason is in ``note``), ``bad-frame`` (wrong shape), ``no-code``
+(no code measured yet: the tracker is seeded by the first frame that has one), or a tracking
+status of :data:`hpjax.TRACK_STATUS_NAMES` (``jump``, ``out-of-frame``, ``signal-lost``, …) for a
+marker that was lost and not found again by re-detection. One bad frame never stops the run.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io as _io
+import json
+import math
+import os
+import time
+from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
+from types import SimpleNamespace
+
+import jax.numpy as jnp
+import numpy as np
+
+from ._pose import Pose
+from ._progress import Progress
+from .estimate import Marker, detect, relative_pose
+from .io import Frame, ImageReadError, count_frames, iter_frames
+from .track import EMPTY, TRACK_OK, TRACK_STATUS_NAMES, Tracker, TrackState
+
+__all__ = ["COLUMNS", "FORMATS", "TrackingRun", "TrackingSummary", "checkpoint_path",
+           "plot_rows", "read_rows", "summarize"]
+
+COLUMNS = ("frame", "file", "id", "x", "y", "theta", "pixel_size", "x_phys", "y_phys", "status",
+           "peak_power", "residual_rms", "jump", "detected", "ref_id", "rel_u", "rel_v",
+           "rel_theta", "note")
+"""Columns of a tracking results file, in order.
+
+frame (from 0), file (``stack.tif#3`` for a TIFF page), id, x, y (px), theta (rad), pixel_size
+(period units per px), x_phys, y_phys (period units: x · pixel_size), status ("ok" when
+measured), peak_power (fraction of the snapshot's AC spectral energy in the lattice peaks),
+residual_rms (rad, plane-fit residual), jump (px moved since the last good pose), detected (1
+where the full detector seeded the marker in this frame), ref_id and rel_u, rel_v (period units),
+rel_theta (rad): the pose of this code in the axes of the reference code, note (why a frame
+failed). Pose and relative-pose cells are empty when not measured.
+"""
+
+FORMATS = ("csv", "jsonl")
+_INT_COLUMNS = ("frame", "id", "detected", "ref_id")
+_STR_COLUMNS = ("file", "status", "note")
+_CHECKPOINT_VERSION = 1
+# settings that must agree between a run and its resumption
+_SETTINGS = ("period", "n_modules", "polarity", "bits", "format", "snapshot", "sources")
+
+
+def checkpoint_path(out: str | os.PathLike) -> Path:
+    """Path of the resume checkpoint of results file ``out``: ``<out>.resume.json``."""
+    out = Path(out)
+    return out.with_name(out.name + ".resume.json")
+
+
+def _frame_key(name: str) -> str:
+    """A frame's file name without its folder (``f003.tif``, ``stack.tif#3``), for matching."""
+    return Path(name).name
+
+
+# -- rows ------------------------------------------------------------------------------------
+
+
+def _cell(value) -> str:
+    if value is None:
+        return ""
+    if isinstance(value, float):
+        return repr(value) if math.isfinite(value) else ""
+    return str(value)
+
+
+def _encode(rows: Sequence[dict], fmt: str) -> bytes:
+    if fmt == "csv":
+        buf = _io.StringIO()
+        writer = csv.writer(buf, lineterminator="\n")
+        for r in rows:
+            writer.writerow([_cell(r.get(k)) for k in COLUMNS])
+        return buf.getvalue().encode("utf-8")
+    lines = []
+    for r in rows:
+        obj = {k: (None if isinstance(r.get(k), float) and not math.isfinite(r[k]) else r.get(k))
+               for k in COLUMNS}
+        lines.append(json.dumps(obj, ensure_ascii=False, allow_nan=False) + "\n")
+    return "".join(lines).encode("utf-8")
+
+
+def _header(fmt: str) -> bytes:
+    return (",".join(COLUMNS) + "\n").encode("utf-8") if fmt == "csv" else b""
+
+
+def _parse_csv_row(cells: list[str]) -> dict:
+    row = {}
+    for k, v in zip(COLUMNS, cells, strict=True):
+        if k in _STR_COLUMNS:
+            row[k] = v if v or k != "note" else None
+        elif v == "":
+            row[k] = None
+        elif k in _INT_COLUMNS:
+            row[k] = int(v)
+        else:
+            row[k] = float(v)
+    return row
+
+
+def _parse_lines(data: bytes, fmt: str) -> list[tuple[int, dict]]:
+    """(end byte offset, row) of every complete (newline-terminated) row of a results file.
+
+    ``ValueError`` when the file is not an hpjax tracking file.
+    """
+    out = []
+    pos = 0
+    if fmt == "csv":
+        header = _header("csv")
+        if not data.startswith(header):
+            raise ValueError("its first line is not the header of an hpjax track CSV")
+        pos = len(header)
+    while True:
+        end = data.find(b"\n", pos)
+        if end < 0:
+            break
+        line = data[pos:end].decode("utf-8")
+        try:
+            if fmt == "csv":
+                row = _parse_csv_row(next(csv.reader([line])))
+            else:
+                obj = json.loads(line)
+                row = {k: obj.get(k) for k in COLUMNS}
+                if not isinstance(row["frame"], int):
+                    raise ValueError
+        except (ValueError, StopIteration, TypeError) as err:
+            raise ValueError(f"unreadable row at byte {pos}: {line[:60]!r}") from err
+        out.append((end + 1, row))
+        pos = end + 1
+    return out
+
+
+def read_rows(path: str | os.PathLike, fmt: str | None = None) -> list[dict]:
+    """The rows of a tracking results file (CSV or JSON lines), as dicts with typed values.
+
+    Integer columns are ints, numeric columns floats, empty cells None. A partly written last
+    line is ignored. ``fmt``: "csv" or "jsonl"; None: from the extension (``.jsonl`` or CSV).
+    """
+    p = Path(path)
+    fmt = fmt or ("jsonl" if p.suffix.lower() in (".jsonl", ".ndjson") else "csv")
+    try:
+        return [row for _, row in _parse_lines(p.read_bytes(), fmt)]
+    except ValueError as err:
+        raise ValueError(f"cannot read tracking results '{p}': {err}") from None
+
+
+# -- tracker state ---------------------------------------------------------------------------
+
+
+def _nan_to_none(values) -> list:
+    return [float(v) if math.isfinite(float(v)) else None for v in np.asarray(values).ravel()]
+
+
+def _none_to_nan(values) -> list[float]:
+    return [math.nan if v is None else float(v) for v in values]
+
+
+def _tracker_to_json(tracker: Tracker) -> dict:
+    st, spec = tracker.state, tracker.spec
+    return {
+        "frame_shape": list(spec.frame_shape),
+        "snapshot": spec.snapshot,
+        "n_modules": spec.n_modules,
+        "dtype": spec.dtype,
+        "period": tracker.period,
+        "state": {
+            "x": _nan_to_none(st.pose.x), "y": _nan_to_none(st.pose.y),
+            "theta": _nan_to_none(st.pose.theta),
+            "pixel_period": _nan_to_none(st.pixel_period), "sign": _nan_to_none(st.sign),
+            "marker_id": [int(v) for v in np.asarray(st.marker_id)],
+            "status": [int(v) for v in np.asarray(st.status)],
+            "ref_power": _nan_to_none(st.ref_power), "frame": int(st.frame),
+        },
+    }
+
+
+def _tracker_from_json(d: dict) -> Tracker:
+    """The tracker of a checkpoint, with exactly its state (same spec: no recompilation)."""
+    s = d["state"]
+    period = float(d["period"])
+    n = len(s["marker_id"])
+    pp = _none_to_nan(s["pixel_period"])
+    fill = float(np.nanmedian(pp)) if np.isfinite(pp).any() else 8.0
+    shape = tuple(int(v) for v in d["frame_shape"])
+    # placeholder markers give the spec; the state is then replaced by the saved one
+    markers = [Marker(id=max(int(s["marker_id"][i]), 0), pose=Pose(0.0, 0.0, 0.0),
+                      pixel_size=period / (pp[i] if math.isfinite(pp[i]) else fill),
+                      n_modules=int(d["n_modules"]), polarity="bright", period=period)
+               for i in range(n)]
+    tracker = Tracker(markers, shape, n_modules=int(d["n_modules"]), snapshot=int(d["snapshot"]),
+                      max_markers=n, dtype=d["dtype"])
+    dt = jnp.dtype(d["dtype"])
+    tracker.state = TrackState(
+        pose=Pose(jnp.asarray(_none_to_nan(s["x"]), dt), jnp.asarray(_none_to_nan(s["y"]), dt),
+                  jnp.asarray(_none_to_nan(s["theta"]), dt)),
+        pixel_period=jnp.asarray(pp, dt),
+        sign=jnp.asarray(_none_to_nan(s["sign"]), dt),
+        marker_id=jnp.asarray(s["marker_id"], jnp.int32),
+        status=jnp.asarray(s["status"], jnp.int32),
+        ref_power=jnp.asarray(_none_to_nan(s["ref_power"]), dt),
+        period=jnp.asarray(period, dt),
+        frame=jnp.asarray(int(s["frame"]), jnp.int32),
+    )
+    return tracker
+
+
+# -- the run ---------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class RunReport:
+    """What :meth:`TrackingRun.run` did: frames ``first_frame … last_frame`` in ``elapsed`` s."""
+
+    first_frame: int
+    last_frame: int
+    n_frames: int
+    rows: int
+    elapsed: float
+    resumed: bool
+    notes: list[str]
+
+    @property
+    def frames_done(self) -> int:
+        return self.last_frame - self.first_frame + 1
+
+    @property
+    def fps(self) -> float:
+        return self.frames_done / self.elapsed if self.elapsed > 0 else 0.0
+
+
+class TrackingRun:
+    """One tracking run of image sources into a results file (see the module docstring).
+
+    Parameters
+    ----------
+    sources : folders, multi-page TIFFs, image files or glob patterns, tracked in order as one
+        sequence.
+    period : the codes' dot period λ (physical units, µm): pixel size = λ / pixel period.
+    out : results file (CSV, or JSON lines with ``fmt="jsonl"``).
+    fmt : "csv" or "jsonl".
+    reference : ID of the reference code of the relative poses; None: the smallest ID tracked.
+    n_modules, polarity : restrict the detection (as in :func:`hpjax.detect`).
+    bits : data bits of integer images (12 for 12-bit data stored in 16 bits).
+    snapshot : snapshot size S (px) of detection and tracking; None: detect's choice.
+    resume : continue the run recorded in ``out`` (and its checkpoint) instead of starting one.
+
+    ``ValueError`` (an :class:`~hpjax.io.ImageReadError` for the sources) at construction for
+    anything wrong with the input: missing source, empty folder, settings that differ from
+    those of the run being resumed, a results file that is not a tracking file.
+    """
+
+    def __init__(self, sources: Sequence[str | os.PathLike], period: float, out: str | os.PathLike,
+                 *, fmt: str = "csv", reference: int | None = None, n_modules: int | None = None,
+                 polarity: str | None = None, bits: int | None = None,
+                 snapshot: int | None = None, resume: bool = False):
+        if fmt not in FORMATS:
+            raise ValueError(f"format must be one of {', '.join(FORMATS)}, got {fmt!r}")
+        if not (isinstance(period, (int, float)) and math.isfinite(period) and period > 0):
+            raise ValueError(f"period must be a positive number (physical units), got {period!r}")
+        self.sources = [str(s) for s in sources]
+        if not self.sources:
+            raise ValueError("no image source given")
+        self.out = Path(out)
+        self.checkpoint = checkpoint_path(self.out)
+        self.settings = {"period": float(period), "n_modules": n_modules, "polarity": polarity,
+                         "bits": bits, "format": fmt, "snapshot": snapshot,
+                         "sources": [_frame_key(s.rstrip("/\\")) or s for s in self.sources]}
+        self.fmt = fmt
+        self.reference = reference
+        # frames per source (an unreadable file counts as one frame); raises for a bad source
+        self.counts = [count_frames(s, errors="keep") for s in self.sources]
+        self.n_frames = sum(self.counts)
+        self.tracker: Tracker | None = None
+        self.start = 0
+        self.truncate_to = 0
+        self.resumed = False
+        self.notes: list[str] = []
+        self.last_frame = -1
+        self.rows_written = 0
+        if resume and self.out.exists():
+            self._prepare_resume()
+
+    # -- resume ----------------------------------------------------------------------------
+
+    def _load_checkpoint(self) -> dict | None:
+        try:
+            ck = json.loads(self.checkpoint.read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            return None
+        if not isinstance(ck, dict) or ck.get("version") != _CHECKPOINT_VERSION:
+            return None
+        return ck
+
+    def _prepare_resume(self) -> None:
+        data = self.out.read_bytes()
+        try:
+            lines = _parse_lines(data, self.fmt)
+        except ValueError as err:
+            raise ValueError(f"cannot resume from '{self.out}': {err} (is it a tracking file "
+                             f"in {self.fmt} format?)") from None
+        ck = self._load_checkpoint()
+        if ck is not None:
+            saved = ck.get("settings", {})
+            for key in _SETTINGS:
+                given, was = self.settings[key], saved.get(key)
+                if key in ("n_modules", "polarity", "bits", "snapshot") and given is None:
+                    self.settings[key] = was  # not given again: take the run's setting
+                elif given != was:
+                    raise ValueError(f"cannot resume '{self.out}': it was started with {key} "
+                                     f"{was!r}, not {given!r} (start a new run with --overwrite)")
+            if self.reference is None:
+                self.reference = ck.get("reference")
+            elif ck.get("reference") is not None and self.reference != ck["reference"]:
+                raise ValueError(f"cannot resume '{self.out}': it was started with reference "
+                                 f"ID {ck['reference']}, not {self.reference}")
+        self.resumed = True
+        size = int(ck.get("rows_bytes", -1)) if ck else -1
+        ends = {end for end, _ in lines} | {len(_header(self.fmt))}
+        if ck is not None and size in ends and size <= len(data):
+            last = int(ck["frame"])
+            rows = [r for end, r in lines if end <= size]
+            if rows and (rows[-1]["frame"] != last):
+                ck = None  # the file and the checkpoint disagree: fall back to the rows
+            else:
+                self.start, self.truncate_to = last + 1, size
+                self.rows_written = len(rows)
+                self._check_source(rows)
+                if ck.get("tracker") is not None:
+                    self.tracker = _tracker_from_json(ck["tracker"])
+                if len(data) > size:
+                    self.notes.append(f"dropped {len(data) - size} bytes of a partly written "
+                                      f"frame {last + 1}")
+                return
+        # no usable checkpoint: drop the last frame present (maybe partial), re-detect there
+        if not lines:
+            self.start, self.truncate_to = 0, 0
+            self.notes.append("no complete row to resume from: starting again")
+            return
+        last = lines[-1][1]["frame"]
+        keep = [(end, r) for end, r in lines if r["frame"] < last]
+        self.start = last
+        self.truncate_to = keep[-1][0] if keep else len(_header(self.fmt))
+        self.rows_written = len(keep)
+        self._check_source([r for _, r in keep])
+        self.notes.append(f"no checkpoint ({self.checkpoint.name}): re-detecting the codes at "
+                          f"frame {last}")
+
+    def _check_source(self, rows: list[dict]) -> None:
+        """ValueError when the rows' last frame is not the same file in the current source."""
+        if not rows:
+            return
+        frame, name = rows[-1]["frame"], rows[-1]["file"]
+        if frame >= self.n_frames:
+            raise ValueError(f"cannot resume '{self.out}': it holds frame {frame} but the source "
+                             f"has {self.n_frames} frames")
+        for fr in self._frames(frame):
+            if _frame_key(fr.file) != _frame_key(name):
+                raise ValueError(f"cannot resume '{self.out}': its frame {frame} is '{name}' but "
+                                 f"the source's frame {frame} is '{fr.file}'")
+            break
+
+    # -- frames ----------------------------------------------------------------------------
+
+    def _frames(self, start: int) -> Iterator[Frame]:
+        """Frames ``start …`` of the concatenated sources, globally numbered."""
+        offset = 0
+        for source, n in zip(self.sources, self.counts, strict=True):
+            if start < offset + n:
+                for fr in iter_frames(source, bits=self.settings["bits"],
+                                      start=max(0, start - offset), errors="keep"):
+                    yield dataclasses.replace(fr, index=fr.index + offset)
+            offset += n
+
+    def _seed(self, frame: Frame) -> list[dict] | None:
+        """Detect on a frame; on success set the tracker and return the rows, else None."""
+        s = self.settings
+        markers = detect(frame.image, s["period"], n_modules=s["n_modules"],
+                         polarity=s["polarity"], snapshot=s["snapshot"])
+        ok = [m for m in markers if m.ok]
+        if not ok:
+            return None
+        sizes = [m.n_modules for m in ok]
+        n_modules = s["n_modules"]
+        if n_modules is None:  # the reference's N, else the most common one
+            ref = [m for m in ok if m.id == self.reference]
+            n_modules = ref[0].n_modules if ref else max(set(sizes), key=sizes.count)
+        ok = [m for m in ok if m.n_modules == n_modules]
+        ids = sorted({m.id for m in ok})
+        if self.reference is None:
+            self.reference = ids[0]
+        elif self.reference not in ids:
+            raise _UserInputError(
+                f"reference ID {self.reference} is not among the codes found in frame "
+                f"{frame.index} ('{frame.file}': IDs {', '.join(map(str, ids))})")
+        self.tracker = Tracker(ok, frame.image.shape, n_modules=n_modules,
+                               snapshot=s["snapshot"])
+        slots = [dict(id=m.id, ok=True, x=float(m.pose.x), y=float(m.pose.y),
+                      theta=float(m.pose.theta), pixel_size=float(m.pixel_size),
+                      peak_power=m.quality.get("peak_power"),
+                      residual_rms=m.quality.get("residual_rms"), jump=None, detected=1,
+                      status="ok") for m in ok[: self.tracker.spec.n_markers]]
+        return self._rows(frame, slots)
+
+    def _track(self, frame: Frame) -> list[dict]:
+        tracker = self.tracker
+        res = tracker.update(frame.image)
+        ids = tracker.marker_ids
+        a = {k: np.asarray(v) for k, v in (
+            ("x", res.pose.x), ("y", res.pose.y), ("theta", res.pose.theta),
+            ("pixel_size", res.pixel_size), ("status", res.status),
+            ("peak_power", res.peak_power), ("residual_rms", res.residual_rms),
+            ("jump", res.jump), ("reseeded", res.reseeded))}
+        slots = []
+        for i, marker_id in enumerate(ids):
+            status = int(a["status"][i])
+            if status == EMPTY or marker_id < 0:
+                continue
+            ok = status == TRACK_OK
+            slots.append(dict(
+                id=marker_id, ok=ok, status=TRACK_STATUS_NAMES.get(status, str(status)),
+                x=float(a["x"][i]), y=float(a["y"][i]), theta=float(a["theta"][i]),
+                pixel_size=float(a["pixel_size"][i]), peak_power=float(a["peak_power"][i]),
+                residual_rms=float(a["residual_rms"][i]), jump=float(a["jump"][i]),
+                detected=int(bool(a["reseeded"][i]))))
+        return self._rows(frame, slots)
+
+    def _rows(self, frame: Frame, slots: list[dict]) -> list[dict]:
+        ref = next((s for s in slots if s["id"] == self.reference and s["ok"]), None)
+        rows = []
+        for s in slots:
+            row = {"frame": frame.index, "file": frame.file, "id": s["id"], "status": s["status"],
+                   "peak_power": s["peak_power"], "residual_rms": s["residual_rms"],
+                   "jump": s["jump"], "detected": s["detected"]}
+            if s["ok"]:
+                ps = s["pixel_size"]
+                row.update(x=s["x"], y=s["y"], theta=s["theta"], pixel_size=ps,
+                           x_phys=s["x"] * ps, y_phys=s["y"] * ps)
+                if ref is not None and s is not ref:
+                    rel = relative_pose(_as_marker(ref), _as_marker(s))
+                    row.update(ref_id=self.reference, rel_u=float(rel.x), rel_v=float(rel.y),
+                               rel_theta=float(rel.theta))
+            rows.append(row)
+        return rows
+
+    def _measure(self, frame: Frame) -> list[dict]:
+        """The rows of one frame; never raises for the frame's content."""
+        bad = {"frame": frame.index, "file": frame.file}
+        if frame.image is None:
+            return [{**bad, "status": "unreadable", "note": frame.error}]
+        if frame.image.ndim != 2:
+            return [{**bad, "status": "bad-frame",
+                     "note": f"not a gray image (shape {frame.image.shape})"}]
+        if self.tracker is None:
+            rows = self._seed(frame)
+            if rows is None:
+                return [{**bad, "status": "no-code",
+                         "note": f"no HP code measured with period {self.settings['period']:g}"}]
+            return rows
+        shape = self.tracker.spec.frame_shape
+        if frame.image.shape != shape:
+            return [{**bad, "status": "bad-frame", "note": f"shape {frame.image.shape} differs "
+                     f"from the first frame's {shape}"}]
+        try:
+            return self._track(frame)
+        except ImageReadError as err:
+            return [{**bad, "status": "unreadable", "note": str(err)}]
+        except ValueError as err:  # a frame the tracker refuses (dtype, …)
+            return [{**bad, "status": "bad-frame", "note": " ".join(str(err).split())}]
+
+    def _write_checkpoint(self, frame: int, rows_bytes: int) -> None:
+        ck = {"version": _CHECKPOINT_VERSION, "frame": frame, "rows_bytes": rows_bytes,
+              "results": self.out.name, "settings": self.settings, "reference": self.reference,
+              "tracker": None if self.tracker is None else _tracker_to_json(self.tracker)}
+        tmp = self.checkpoint.with_name(self.checkpoint.name + ".tmp")
+        tmp.write_text(json.dumps(ck, allow_nan=False), encoding="utf-8")
+        os.replace(tmp, self.checkpoint)
+
+    def run(self, progress: bool = True,
+            on_frame: Callable[[int], None] | None = None) -> RunReport:
+        """Track the remaining frames, appending rows; returns a :class:`RunReport`.
+
+        Parameters
+        ----------
+        progress : show a progress bar with frames/s on stderr (a final line when not a tty).
+        on_frame : called with the frame index after each frame's rows and checkpoint are
+            written (a hook for tests and callers; an exception there stops the run, keeping
+            every finished frame).
+        """
+        t0 = time.perf_counter()
+        first = self.start
+        if self.resumed:
+            with open(self.out, "r+b") as f:
+                f.truncate(self.truncate_to)
+            mode = "ab"
+        else:
+            self.checkpoint.unlink(missing_ok=True)  # a stale one would mislead --resume
+            mode = "wb"
+        with open(self.out, mode) as f, Progress(self.n_frames - first, "track",
+                                                  unit="frames", enabled=progress) as bar:
+            if not self.resumed:
+                f.write(_header(self.fmt))
+                f.flush()
+                self._write_checkpoint(-1, f.tell())
+            for frame in self._frames(first):
+                rows = self._measure(frame)
+                f.write(_encode(rows, self.fmt))
+                f.flush()
+                self.rows_written += len(rows)
+                self.last_frame = frame.index
+                self._write_checkpoint(frame.index, f.tell())
+                bar.update(1)
+                if on_frame is not None:
+                    on_frame(frame.index)
+        self.last_frame = max(self.last_frame, first - 1)
+        return RunReport(first, self.last_frame, self.n_frames, self.rows_written,
+                         time.perf_counter() - t0, self.resumed, self.notes)
+
+
+class _UserInputError(ValueError):
+    """A problem with the user's input found during the run (e.g. an absent reference ID)."""
+
+
+def _as_marker(slot: dict) -> SimpleNamespace:
+    return SimpleNamespace(pose=Pose(slot["x"], slot["y"], slot["theta"]),
+                           pixel_size=slot["pixel_size"])
+
+
+# -- summary ---------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class MarkerStats:
+    """Per-marker figures over a run: ok frames, mean and std of the pose and relative pose."""
+
+    id: int
+    n_ok: int
+    n_rows: int
+    mean: dict[str, float]
+    std: dict[str, float]
+    redetections: int
+
+
+@dataclasses.dataclass
+class TrackingSummary:
+    """Figures of a tracking results file (:func:`summarize`)."""
+
+    n_frames: int
+    n_rows: int
+    reference: int | None
+    markers: list[MarkerStats]
+    problems: dict[int, list[str]]  # frame → statuses other than ok
+
+    def text(self) -> str:
+        """A short human-readable table."""
+        lines = [f"{self.n_frames} frames, {self.n_rows} rows"
+                 + (f"; relative poses in the axes of code {self.reference}"
+                    if self.reference is not None else "")]
+        head = (f"  {'id':>4} {'ok frames':>10} {'mean x (px)':>13} {'mean y (px)':>13} "
+                f"{'std x (px)':>11} {'std y (px)':>11} {'std θ (rad)':>12} "
+                f"{'std rel u':>10} {'std rel v':>10} {'std rel θ':>10}")
+        lines.append(head)
+
+        def f(d, k, fmt):
+            v = d.get(k)
+            width = int(fmt.split(".")[0])
+            return format(v, fmt) if v is not None and math.isfinite(v) else "-".rjust(width)
+
+        for m in self.markers:
+            lines.append(
+                f"  {m.id:>4} {m.n_ok:>4}/{m.n_rows:<5} {f(m.mean, 'x', '13.4f')} "
+                f"{f(m.mean, 'y', '13.4f')} {f(m.std, 'x', '11.3e')} {f(m.std, 'y', '11.3e')} "
+                f"{f(m.std, 'theta', '12.3e')} {f(m.std, 'rel_u', '10.3e')} "
+                f"{f(m.std, 'rel_v', '10.3e')} {f(m.std, 'rel_theta', '10.3e')}")
+        lines.append("  (std over the run; rel u, v in period units, θ in rad; "
+                     f"{sum(m.redetections for m in self.markers)} re-detection(s))")
+        if self.problems:
+            shown = list(self.problems.items())[:8]
+            text = ", ".join(f"{k} ({'/'.join(v)})" for k, v in shown)
+            more = f", … {len(self.problems) - len(shown)} more" if len(self.problems) > 8 else ""
+            lines.append(f"  frames with problems: {len(self.problems)}: {text}{more}")
+        else:
+            lines.append("  frames with problems: none")
+        return "\n".join(lines)
+
+
+def summarize(rows: Sequence[dict]) -> TrackingSummary:
+    """Per-marker std of x, y, θ and of the relative pose over the ok rows, and the frames
+    with a status other than ok (see :data:`COLUMNS`)."""
+    frames = sorted({r["frame"] for r in rows})
+    problems: dict[int, list[str]] = {}
+    for r in rows:
+        if r["status"] != "ok":
+            statuses = problems.setdefault(r["frame"], [])
+            label = r["status"] if r.get("id") is None else f"{r['id']}:{r['status']}"
+            if label not in statuses:
+                statuses.append(label)
+    ids = sorted({r["id"] for r in rows if r.get("id") is not None})
+    refs = {r["ref_id"] for r in rows if r.get("ref_id") is not None}
+    markers = []
+    for i in ids:
+        mine = [r for r in rows if r.get("id") == i]
+        good = [r for r in mine if r["status"] == "ok"]
+        mean, std = {}, {}
+        for k in ("x", "y", "theta", "pixel_size", "rel_u", "rel_v", "rel_theta"):
+            v = np.array([r[k] for r in good if r.get(k) is not None], float)
+            if v.size:
+                mean[k] = float(np.mean(v))
+                std[k] = float(np.std(v, ddof=1)) if v.size > 1 else math.nan
+        redet = sum(1 for r in mine if r.get("detected") == 1) - (1 if mine else 0)
+        markers.append(MarkerStats(i, len(good), len(mine), mean, std, max(redet, 0)))
+    return TrackingSummary(len(frames), len(rows), min(refs) if refs else None, markers,
+                           problems)
+
+
+# -- plot ------------------------------------------------------------------------------------
+
+
+def plot_rows(rows: Sequence[dict], path: str | os.PathLike, title: str = "") -> Path:
+    """PNG of x, y (px), θ (rad) of every marker (as the change from its first measured
+    value, given in the legend) and of the relative pose (period units, rad) versus frame;
+    frames with problems are marked by red ticks along the bottom."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(13, 7), dpi=100, layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(2, 3, sharex=True)
+    ids = sorted({r["id"] for r in rows if r.get("id") is not None})
+    panels = [("x", "Δx (px) from the first frame"), ("y", "Δy (px) from the first frame"),
+              ("theta", "Δθ (rad) from the first frame"), ("rel_u", "rel u (period units)"),
+              ("rel_v", "rel v (period units)"), ("rel_theta", "rel θ (rad)")]
+    bad = sorted({r["frame"] for r in rows if r["status"] != "ok"})
+    for k, (ax, (key, label)) in enumerate(zip(axes.ravel(), panels, strict=True)):
+        for i in ids:
+            pts = [(r["frame"], r[key]) for r in rows
+                   if r.get("id") == i and r["status"] == "ok" and r.get(key) is not None]
+            if not pts:
+                continue
+            f, v = np.array(pts, float).T
+            if k < 3:  # pose panels: motion from the first measured value, given in the legend
+                unit = "rad" if key == "theta" else "px"
+                symbol = {"x": "x", "y": "y", "theta": "θ"}[key]
+                name = f"ID {i} ({symbol}₀ = {v[0]:.4f} {unit})"
+                v = v - v[0]
+            else:
+                ref = next(r["ref_id"] for r in rows if r.get("id") == i and r.get(key) is not None)
+                name = f"ID {i} in the axes of ID {ref}"
+            ax.plot(f, v, ".-", ms=3, lw=0.8, label=name)
+        if bad:
+            ax.plot(bad, np.zeros(len(bad)), "|", color="red", ms=10,
+                    transform=ax.get_xaxis_transform(), label="problem frame")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+        ax.ticklabel_format(axis="y", useOffset=False)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7, loc="best")
+    for ax in axes[1]:
+        ax.set_xlabel("frame")
+    fig.suptitle(title or "hpjax track", fontsize=11)
+    out = Path(path)
+    fig.savefig(out)
+    return out
