@@ -136,6 +136,7 @@ def _build_parser() -> _Parser:
             "start here:\n"
             "  hpjax demo                                  render + measure a sample scene\n"
             "  hpjax detect image.png --period 20 --overlay out.png\n"
+            "  hpjax track frames/ --period 20 --plot poses.png   poses of every frame\n"
             "  hpjax COMMAND --help                        options and an example\n"
             "\n"
             "Positions are in px with pixel centres at integers (x = column, y = row), angles\n"
@@ -282,7 +283,8 @@ def _build_parser() -> _Parser:
         epilog=(
             "example:\n"
             "  hpjax render --out scene.png --shape 512 640 --pose 180.3 250.8 0.12 --id 1 \\\n"
-            "      --pose 460.6 262.2 -0.43 --id 2 --read-noise 8 --gain 2 --seed 1"
+            "      --pose 460.6 262.2 -0.43 --id 2 --read-noise 8 --gain 2 --seed 1\n"
+            "  hpjax render --out code.tif --bits 0 --format json > truth.json"
         ),
     )
     p.add_argument("--out", type=Path, required=True, metavar="FILE", help=".png, .tif or .tiff")
@@ -314,6 +316,9 @@ def _build_parser() -> _Parser:
     p.add_argument("--gain", type=_positive, default=None, metavar="E_PER_DN",
                    help="electrons per DN: adds shot noise")
     p.add_argument("--seed", type=_integer(0), default=0, help="seed of the noise")
+    p.add_argument("--format", choices=("text", "json"), default="text",
+                   help="what to print: text, or a JSON object (file, image, camera, noise and "
+                        "the true pose of every code) for scripts")
     p.set_defaults(func=_cmd_render)
 
     # -- export ----------------------------------------------------------------------------
@@ -326,7 +331,11 @@ def _build_parser() -> _Parser:
             "'hpjax[mask]'), or a PNG at --pixels-per-module with a 2-module quiet zone\n"
             "(dark dots on white). The format comes from the extension of --out."
         ),
-        epilog="example:\n  hpjax export --n-modules 33 --id 5 --period 8 --out code5.svg",
+        epilog=(
+            "examples:\n"
+            "  hpjax export --n-modules 33 --id 5 --period 8 --out code5.svg\n"
+            "  hpjax export --n-modules 37 --id 12 --period 20 --out code12.gds --format json"
+        ),
     )
     p.add_argument("--n-modules", type=_n_modules, default=33, metavar="N",
                    help="modules per side (odd ≥ 17)")
@@ -337,6 +346,9 @@ def _build_parser() -> _Parser:
     p.add_argument("--out", type=Path, required=True, metavar="FILE", help=".svg, .gds or .png")
     p.add_argument("--pixels-per-module", type=_integer(1, 1000), default=10, metavar="K",
                    help="PNG only")
+    p.add_argument("--format", choices=("text", "json"), default="text",
+                   help="what to print: text, or a JSON object (file, N, ID, ID bits, period, "
+                        "side, format) for scripts")
     p.set_defaults(func=_cmd_export)
 
     # -- study -----------------------------------------------------------------------------
@@ -819,6 +831,10 @@ def _cmd_render(args) -> int:
         write_image(args.out, image.astype(np.float32))
     else:
         write_image(args.out, image, bits=bits)
+    if args.format == "json":
+        print(json.dumps(_render_json(args, codes, poses, bits, noisy, elapsed), indent=2,
+                         ensure_ascii=False))
+        return 0
     noise = "noise-free"
     if noisy:
         parts = ([f"shot (gain {args.gain:g} e⁻/DN)"] if args.gain is not None else []) + (
@@ -835,6 +851,28 @@ def _cmd_render(args) -> int:
         print(f"  code N = {code.n_modules}, period {code.period:g} µm, ID {code.marker_id}: "
               f"x {x:.6f} px, y {y:.6f} px, θ {th:.8f} rad{note}")
     return 0
+
+
+def _render_json(args, codes, poses, bits, noisy, elapsed) -> dict:
+    """What ``hpjax render`` wrote, with the true pose of every code (px, rad, µm)."""
+    rows, cols = args.shape
+    return {
+        "file": str(args.out),
+        "shape": [rows, cols],
+        "dtype": "float32" if bits is None else ("uint8" if bits <= 8 else "uint16"),
+        "bits": bits,
+        "camera": {"pixel_size": args.pixel_size, "psf_sigma": args.psf,
+                   "polarity": args.polarity, "background": args.background,
+                   "contrast": args.contrast},
+        "noise": {"seed": args.seed if noisy else None, "gain": args.gain,
+                  "read_noise": args.read_noise},
+        "codes": [{"id": c.marker_id, "n_modules": c.n_modules, "period": c.period,
+                   "x": float(x), "y": float(y), "theta": float(th),
+                   "pixel_size": args.pixel_size, "x_phys": float(x) * args.pixel_size,
+                   "y_phys": float(y) * args.pixel_size}
+                  for c, (x, y, th) in zip(codes, poses, strict=True)],
+        "seconds": round(elapsed, 3),
+    }
 
 
 # ------------------------------------------------------------------------------------------
@@ -861,6 +899,12 @@ def _cmd_export(args) -> int:
         code.to_png(args.out, pixels_per_module=args.pixels_per_module)
         side = (code.n_modules + 4) * args.pixels_per_module
         what = f"PNG {side}×{side} px, {args.pixels_per_module} px/module, 2-module quiet zone"
+    if args.format == "json":
+        print(json.dumps({"file": str(args.out), "format": ext[1:], "n_modules": code.n_modules,
+                          "id": code.marker_id, "id_bits": code.id_bits, "period": code.period,
+                          "module": code.period / 2, "side": code.size, "unit": "µm",
+                          "description": what}, indent=2, ensure_ascii=False))
+        return 0
     print(f"wrote {args.out}: HP code N = {code.n_modules}, ID {code.marker_id} "
           f"({code.id_bits} ID bits), period {code.period:g} µm, side {code.size:g} µm ({what})")
     return 0

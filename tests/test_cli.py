@@ -50,7 +50,7 @@ def test_python_m_help_subprocess():
     assert res.stderr == ""
 
 
-@pytest.mark.parametrize("command", ["demo", "detect", "render", "export", "study"])
+@pytest.mark.parametrize("command", ["demo", "detect", "track", "render", "export", "study"])
 def test_subcommand_help_has_an_example(capsys, command):
     code, out, err = _run(capsys, command, "--help")
     assert code == 0 and err == ""
@@ -149,6 +149,25 @@ def test_export_svg_png_gds(capsys, tmp_path):
     pytest.importorskip("gdstk")
     code, _, _ = _run(capsys, "export", "--period", 8, "--out", tmp_path / "c.gds")
     assert code == 0 and (tmp_path / "c.gds").stat().st_size > 0
+
+
+def test_render_and_export_json(capsys, tmp_path):
+    """--format json prints one JSON object (the truth of a render, the layout of an export)."""
+    code, out, err = _run(capsys, "render", "--out", tmp_path / "r.tif", "--shape", 96, 128,
+                          "--period", 4, "--pose", 60.25, 47.5, 0.3, "--id", 9, "--bits", 0,
+                          "--format", "json")
+    assert code == 0, err
+    info = json.loads(out)
+    assert info["shape"] == [96, 128] and info["dtype"] == "float32" and info["bits"] is None
+    assert info["codes"] == [{"id": 9, "n_modules": 33, "period": 4.0, "x": 60.25, "y": 47.5,
+                              "theta": 0.3, "pixel_size": 1.0, "x_phys": 60.25, "y_phys": 47.5}]
+    assert read_image(tmp_path / "r.tif").shape == (96, 128)
+    code, out, err = _run(capsys, "export", "--id", 5, "--period", 8, "--out",
+                          tmp_path / "c.svg", "--format", "json")
+    assert code == 0, err
+    info = json.loads(out)
+    assert (info["format"], info["n_modules"], info["id"], info["id_bits"]) == ("svg", 33, 5, 9)
+    assert info["side"] == 132.0 and info["module"] == 4.0
 
 
 def test_study_list(capsys):
