@@ -311,3 +311,56 @@ def test_bad_input(sequence):
         Tracker.from_detection(np.zeros(SHAPE), PERIOD)
     with pytest.raises(ValueError, match="2-D"):
         Tracker.from_detection(np.zeros((2, *SHAPE)), PERIOD)
+
+
+@pytest.mark.slow  # 100 frames, and the scan's own compilation (≈ 30 s on a CPU)
+def test_100_frames_compile_once_and_scan_equals_loop():
+    """Issue 7: a script tracking 100 frames compiles the step once, and ``lax.scan`` over the
+    100-frame stack gives the loop's poses. Each code is rendered at 4 sub-pixel offsets and
+    angles (one batched render), visited 0, 1, 2, 3, 2, 1, … (0.25 px steps), and pasted at a
+    whole-pixel random walk (±1 px per step): at most 1.8 px per frame, below the 2.1 px jump
+    limit, so nothing is re-detected and the scan (which cannot re-detect) must agree."""
+    rng = np.random.default_rng(3)
+    n, phases = 100, 4
+    frac = np.array([[0.1, 0.2], [0.35, 0.45], [0.6, 0.7], [0.85, 0.95]])
+    starts = [(86, 102, 0.15), (232, 154, -0.12)]
+    cam = Camera((CROP, CROP), pixel_size=1.0, psf_sigma=1.0, quadrature=3)
+    crops = []
+    for marker_id, (_, _, th) in zip(IDS, starts, strict=True):
+        pose = Pose(jnp.asarray(CROP / 2 + frac[:, 0]), jnp.asarray(CROP / 2 + frac[:, 1]),
+                    jnp.asarray(th + 1e-3 * np.arange(phases)))
+        crops.append(np.asarray(render(HPCode(33, PERIOD, marker_id), pose, cam)))
+    steps = rng.integers(-1, 2, size=(n, 2, 2))
+    steps[0] = 0
+    shifts = np.clip(np.cumsum(steps, axis=0), -8, 8)
+    frames = np.zeros((n, *SHAPE))
+    truth = [np.empty((n, 3)), np.empty((n, 3))]
+    for t in range(n):
+        p = (0, 1, 2, 3, 2, 1)[t % 6]
+        for c, (x0, y0, th) in enumerate(starts):
+            ox, oy = x0 - CROP // 2 + shifts[t, c, 0], y0 - CROP // 2 + shifts[t, c, 1]
+            frames[t, oy : oy + CROP, ox : ox + CROP] += crops[c][p]
+            truth[c][t] = (ox + CROP / 2 + frac[p, 0], oy + CROP / 2 + frac[p, 1], th + 1e-3 * p)
+    markers = detect(frames[0], PERIOD, snapshot=S)
+    assert [m.id for m in markers] == list(IDS)
+
+    tracker = Tracker(markers, SHAPE, snapshot=S)
+    before = track._TRACES[0]
+    looped = [tracker.update(f) for f in frames]
+    loop_traces = track._TRACES[0] - before
+    assert loop_traces <= 1  # one compilation for 100 frames (0 when cached)
+    assert all(np.all(np.asarray(r.status) == TRACK_OK) for r in looped)
+    assert tracker.redetections == 0
+    dx, dy, dth = _errors(looped, truth)
+    assert np.max(np.abs(dx)) < 1e-4 and np.max(np.abs(dy)) < 1e-4 and np.max(np.abs(dth)) < 5e-6
+
+    scan = Tracker(markers, SHAPE, snapshot=S).run(jnp.asarray(frames))
+    loop = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *looped)
+    assert scan.pose.x.shape == (n, 2)
+    for field in ("x", "y", "theta"):
+        np.testing.assert_allclose(np.asarray(getattr(scan.pose, field)),
+                                   np.asarray(getattr(loop.pose, field)), rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(np.asarray(scan.status), np.asarray(loop.status))
+    print(f"\n100 frames: {loop_traces} step trace(s) in the loop; max |scan − loop| "
+          f"{float(jnp.max(jnp.abs(scan.pose.x - loop.pose.x))):.1e} px; max error "
+          f"{max(np.max(np.abs(dx)), np.max(np.abs(dy))):.1e} px")
