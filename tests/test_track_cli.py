@@ -414,14 +414,14 @@ BIG_PHASES = 4  # sub-pixel renders per code
 def _big_sequence(folder):
     """200 deflate TIFFs (12-bit in uint16) of two moving codes; returns the truth (T, 2, 3).
 
-    Each code is rendered at 4 sub-pixel offsets and angles (one batched render); frame t
-    pastes render t mod 4 at a whole-pixel random walk (±2 px per step), so the motion per
-    frame stays below 3 px (the jump limit is 3.5 px).
+    Each code is rendered at 4 sub-pixel offsets and angles (one batched render), visited
+    0, 1, 2, 3, 2, 1, … (0.25 px steps), and pasted at a whole-pixel random walk (±2 px per
+    step): at most 3.2 px per frame, below the 3.5 px jump limit (no re-detection needed).
     """
     rng = np.random.default_rng(7)
     cam = Camera((BIG_CROP, BIG_CROP), pixel_size=1.0, psf_sigma=1.0)
     starts = [(700.0, 800.0, 0.1), (1650.0, 1200.0, -0.25)]
-    frac = np.array([[0.1, 0.7], [0.35, 0.2], [0.6, 0.95], [0.85, 0.45]])
+    frac = np.array([[0.1, 0.2], [0.35, 0.45], [0.6, 0.7], [0.85, 0.95]])
     crops = []
     for c, marker_id in enumerate((17, 300)):
         th = starts[c][2] + 1e-3 * np.arange(BIG_PHASES)
@@ -434,7 +434,7 @@ def _big_sequence(folder):
     truth = np.empty((BIG_T, 2, 3))
     for t in range(BIG_T):
         cover = np.zeros(BIG)
-        p = t % BIG_PHASES
+        p = (0, 1, 2, 3, 2, 1)[t % 6]
         for c in range(2):
             ox = int(starts[c][0]) - BIG_CROP // 2 + shifts[t, c, 0]
             oy = int(starts[c][1]) - BIG_CROP // 2 + shifts[t, c, 1]
@@ -464,6 +464,7 @@ def test_acceptance_200_frames_kill_and_resume(tmp_path, capsys):
     assert code == 0, err
     rows = _rows(full)
     assert len(rows) == 2 * BIG_T and all(r["status"] == "ok" for r in rows)
+    assert sum(r["detected"] for r in rows) == 2  # frame 0 only: nothing was lost
     ids = (17, 300)
     dx = max(abs(r["x"] - truth[r["frame"], ids.index(r["id"]), 0]) for r in rows)
     dy = max(abs(r["y"] - truth[r["frame"], ids.index(r["id"]), 1]) for r in rows)
