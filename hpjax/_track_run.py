@@ -306,6 +306,9 @@ class TrackingRun:
         self.rows_written = 0
         if resume and self.out.exists():
             self._prepare_resume()
+        elif resume:
+            self.notes.append(f"nothing to resume ('{self.out}' does not exist): starting a "
+                              "new run")
 
     # -- resume ----------------------------------------------------------------------------
 

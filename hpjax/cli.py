@@ -762,8 +762,10 @@ def _cmd_track(args) -> int:
     try:
         report = job.run(progress=True)
     except KeyboardInterrupt:
-        print(f"{PROG}: interrupted after frame {job.last_frame}: {job.rows_written} rows kept "
-              f"in {args.out}; continue with the same command and --resume", file=sys.stderr)
+        where = (f"after frame {job.last_frame}" if job.last_frame >= 0
+                 else "before the first frame")
+        print(f"{PROG}: interrupted {where}: {job.rows_written} rows kept in {args.out}; "
+              "continue with the same command and --resume", file=sys.stderr)
         return 130
     rows = read_rows(args.out, fmt)
     summary = summarize(rows)

@@ -283,6 +283,12 @@ def test_cli_interrupt_exit_130(sources, tmp_path, capsys, monkeypatch):
     assert err.splitlines() == [f"hpjax: interrupted after frame 2: 6 rows kept in {out}; "
                                 "continue with the same command and --resume"]
     assert [r["frame"] for r in _rows(out)] == [0, 0, 1, 1, 2, 2]
+    monkeypatch.undo()
+    # --resume of a run that does not exist starts one, and says so
+    code, text, err = _run(capsys, "track", sources / "stack.tif", "--period", PERIOD, "--out",
+                           tmp_path / "new.csv", "--resume")
+    assert code == 0, err
+    assert "nothing to resume" in text and len(_rows(tmp_path / "new.csv")) == 10
 
 
 # -- bad frames and user errors ------------------------------------------------------------
