@@ -222,8 +222,7 @@ def plot(results: Results, path: str | Path) -> Path:
         ax[0, 2].plot(ts, e[:, 0], color=col, lw=0.8, ls=ls, label=f"e_x, {scen}")
         ax[0, 2].plot(ts, e[:, 1], color=col, lw=0.8, ls=":", label=f"e_y, {scen}")
     ax[0, 2].set(xlabel="t (s)", ylabel="true error (nm)", title=(
-        f"run A, steady state: once / every = {r.ratio[0, 0]:.0f}× (x), "
-        f"{r.ratio[0, 1]:.0f}× (y)"))
+        f"run A, steady state: once/every {r.ratio[0, 0]:.0f}× (x), {r.ratio[0, 1]:.0f}× (y)"))
     ax[0, 2].legend(fontsize=7)
 
     e = tr.error[0] * _UNITS

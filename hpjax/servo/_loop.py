@@ -76,8 +76,9 @@ def _arr(default):
 
 
 def _fast_estimator() -> EstimatorConfig:
-    # one pass of each kind: from a rough pose a frame old (≪ 0.1 px off) it measures the same
-    # as the default (3 passes of each) to < 1e-3 of the noise, at 1/4 of the cost
+    # one pass of each kind: from a rough pose a frame old (≪ 0.1 px off) it measures what the
+    # default (two passes of each kind, two iterations) does within 2 % of the noise std, at
+    # ¼ of the cost (measured on these 6.15 px-period images)
     return EstimatorConfig(passes=1, symmetric_passes=1, iterations=1)
 
 
