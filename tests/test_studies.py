@@ -11,9 +11,9 @@ import math
 import numpy as np
 import pytest
 
-from studies import methods
+from studies import methods, noise, sizing
 
-STUDIES = (methods,)
+STUDIES = (methods, noise, sizing)
 
 
 def _rows(path):
@@ -84,3 +84,120 @@ def test_methods_full(tmp_path):
     for m in ("finder", "centroid"):
         s = _f(summ[m]["smallest_resolved_nm"])
         assert math.isnan(s) or s >= 20.0
+
+
+# -- noise (Table I, Fig. 6) -----------------------------------------------------------------
+@pytest.fixture(scope="module")
+def noise_quick(tmp_path_factory):
+    out = tmp_path_factory.mktemp("noise")
+    paths = noise.main(quick=True, out=out)
+    return paths, _rows(paths[0])
+
+
+def test_noise_quick(noise_quick):
+    """Static std near Table I (12 frames: ±40 %), linearity within the published errors, 5 nm
+    and 10 µrad steps resolved (one step of 8 frames each)."""
+    paths, rows = noise_quick
+    assert [p.name for p in paths] == ["noise.csv", "noise.png"]
+    static = {r["axis"]: r for r in rows if r["kind"] == "static"}
+    for ax, pub in (("x", 1.8), ("y", 2.4), ("theta", 4.56)):
+        assert _f(static[ax]["published"]) == pub
+        assert 0.6 < _f(static[ax]["ratio"]) < 1.4, (ax, static[ax]["value"])
+    lin = {r["axis"]: r for r in rows if r["kind"] == "linearity_error" and r["name"] == "noisy"}
+    assert _f(lin["x"]["value"]) <= 0.09
+    assert _f(lin["theta"]["value"]) <= 0.005
+    steps = [r for r in rows if r["kind"] == "step"]
+    assert {r["axis"] for r in steps} == {"x", "theta"}
+    assert all(r["resolved"] == "1" for r in steps)
+    calib = {r["name"]: _f(r["value"]) for r in rows if r["kind"] == "calibration"}
+    assert calib["gain_e_per_DN"] > 0 and 0 < calib["crlb_x_nm"] < 1.8
+
+
+@pytest.mark.slow
+def test_noise_full(tmp_path):
+    """Calibrated model within 20 % of Table I; linearity ≤ 0.09 % and ≤ 0.005 %; steps."""
+    rows = _rows(noise.main(quick=False, out=tmp_path)[0])
+    for r in (r for r in rows if r["kind"] == "static"):
+        assert 0.8 <= _f(r["ratio"]) <= 1.2, r
+    lin = {r["axis"]: r for r in rows if r["kind"] == "linearity_error" and r["name"] == "noisy"}
+    assert _f(lin["x"]["value"]) <= 0.09 and _f(lin["theta"]["value"]) <= 0.005
+    assert all(r["resolved"] == "1" for r in rows if r["kind"] == "step")
+
+
+# -- sizing (Fig. 4) -------------------------------------------------------------------------
+def test_dot_patch_layout():
+    p = sizing.DotPatch(9, 5.0)
+    assert p.n_periods == 5 and p.modules.sum() == 25 and p.modules[0, 0] and not p.modules[0, 1]
+    with pytest.raises(ValueError):
+        sizing.DotPatch(8, 5.0)
+    assert sizing.Config().snapshot(31) % 8 == 0
+
+
+@pytest.fixture(scope="module")
+def sizing_quick(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sizing")
+    paths = sizing.main(quick=True, out=out)
+    return paths, _rows(paths[0])
+
+
+def test_sizing_quick(sizing_quick):
+    """P = 5 and 17, 24 poses: perfect < 0.01 px at P = 5, ≤ 1e-4 px / 5e-6 rad at P = 17;
+    noisy estimator and ML refinement against the CRLB (loose bars: 24 and 12 poses)."""
+    paths, rows = sizing_quick
+    assert [p.name for p in paths] == ["sizing.csv", "sizing.png"]
+    row = {(int(r["periods"]), r["condition"]): r for r in rows}
+    assert _f(row[5, "perfect"]["std_x_px"]) < 0.01 and _f(row[5, "perfect"]["std_y_px"]) < 0.01
+    assert _f(row[17, "perfect"]["std_x_px"]) <= 1e-4 and _f(row[17, "perfect"]["std_y_px"]) <= 1e-4
+    assert _f(row[17, "perfect"]["std_theta_rad"]) <= 5e-6
+    assert "650" in row[5, "noisy"]["noise"] and "2000" in row[5, "noisy"]["noise"]
+    for p in (5, 17):
+        n, g = row[p, "noisy"], row[p, "refined"]
+        assert 0.9 * _f(n["crlb_x_px"]) < _f(n["std_x_px"])  # no estimator beats the bound
+        for ax in ("x", "y", "theta"):
+            assert _f(n[f"ratio_{ax}"]) < 2.5, (p, ax, n[f"ratio_{ax}"])
+            assert _f(g[f"ratio_{ax}"]) < 1.6, (p, ax, g[f"ratio_{ax}"])
+        assert int(g["n_ok"]) >= 0.9 * int(g["n"])  # Gauss–Newton converged
+    # the bound shrinks with the number of periods
+    assert _f(row[17, "noisy"]["crlb_x_px"]) < 0.5 * _f(row[5, "noisy"]["crlb_x_px"])
+
+
+@pytest.mark.slow
+def test_sizing_full(tmp_path):
+    rows = _rows(sizing.main(quick=False, out=tmp_path)[0])
+    row = {(int(r["periods"]), r["condition"]): r for r in rows}
+    periods = sorted({p for p, _ in row})
+    assert periods[0] == 5 and periods[-1] >= 31 and len(periods) >= 14
+    assert _f(row[5, "perfect"]["std_x_px"]) < 0.01
+    for p in (q for q in periods if q >= 17):
+        f = row[p, "perfect"]
+        assert _f(f["std_x_px"]) <= 1e-4 and _f(f["std_y_px"]) <= 1e-4, p
+        assert _f(f["std_theta_rad"]) <= 5e-6, p
+
+
+# -- design optimisation notebook ------------------------------------------------------------
+def test_design_notebook_quick():
+    """The notebook runs in its reduced form (QUICK = True); both gradient optima agree with the
+    brute-force grids within a grid step (the notebook asserts it; here from its results)."""
+    import json
+    from pathlib import Path
+
+    import nbformat
+    from nbclient import NotebookClient
+
+    path = Path(sizing.__file__).with_name("design_optimisation.ipynb")
+    nb = nbformat.read(path, as_version=4)
+    (param,) = [c for c in nb.cells if "parameters" in c.metadata.get("tags", [])]
+    param.source = "QUICK = True"
+    NotebookClient(nb, timeout=900, kernel_name="python3",
+                   resources={"metadata": {"path": str(path.parent.parent)}}).execute()
+    text = "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code"
+                   for o in c.get("outputs", []))
+    res = json.loads(text.split("RESULTS ", 1)[1].splitlines()[0])
+    a, b = res["a"], res["b"]
+    assert abs(a["p_opt_px"] - a["p_grid_px"]) <= a["grid_step_px"]
+    assert 3.0 < a["p_opt_px"] < 12.0 and a["periods_in_window"] > 3
+    assert abs(math.log(b["L_opt_mm"] / b["L_grid_mm"])) <= math.log(b["grid_ratio_L"])
+    assert abs(math.log(b["t_opt_um"] / b["t_grid_um"])) <= math.log(b["grid_ratio_t"])
+    assert b["resolution_uN"] == pytest.approx(10.0, rel=1e-6)
+    assert b["range_mN"] == pytest.approx(200.0, rel=1e-6)
+    assert abs(b["L_opt_mm"] / b["L_exact_mm"] - 1) < 1e-3  # the closed-form optimum

@@ -1,0 +1,451 @@
+"""How many periods a code needs: pose error against the number of periods P (André et al.,
+IEEE T-ASE 2022, Fig. 4), with the Cramér–Rao bound of every condition.
+
+For each P (5…31, odd), ``n_poses`` images of a code at a random sub-pixel position and a random
+angle, each image rendered once (hpjax renderer) and measured twice by :func:`hpjax.estimate`:
+
+- **perfect**: the noise-free float image;
+- **noisy**: the same image, 12-bit, with additive white Gaussian noise of std 650 DN on the
+  0…4095 scale ("magnitude 650" of the paper taken as the std), contrast 2000 DN, background
+  1048 DN (levels 1048 and 3048, centred in the range; ≈ 5 % of the pixels clip at 0 or 4095).
+
+The pipeline is one ``jit`` per P: ``lax.map`` (``batch_size`` images at a time, so memory stays
+bounded) over render → noise → estimate. The CRLB (:func:`hpjax.crlb`, read noise 650 DN + the
+1/12 DN² rounding, background, contrast and pixel size unknown) is averaged over ``n_crlb`` of the
+poses. A maximum-likelihood fit (Gauss–Newton against the same renderer, see :func:`ml_fit`) refines
+the noisy estimates of the first ``n_refine`` poses at the counts ``refine_periods``.
+
+**Layout.** An HP code has N = 2P − 1 modules and needs N ≥ 17 for its three finders, so P = 5
+and 7 cannot be HP codes. The sweep therefore uses, at every P, a finder-less P×P dot patch
+(:class:`DotPatch`): the quantity studied is the periodic area's size; the finders only give the
+rough pose, which the study takes from the truth plus a realistic coarse-detection error
+(σ = 0.1 px, 2 mrad). The estimator is told the layout through its mask options (the whole
+N×N square, no finder corners, no ID row: ``PATCH_ESTIMATOR``); everything else is its default.
+
+VERNIER-like conditions: pixel period 5 px (2.5 px modules), Gaussian PSF σ = 1 px, 4×4-node
+pixel-aperture quadrature → here 3×3 (``quadrature=3``: 1.3e-6 of the contrast from 4×4, 1.5×
+faster), snapshot = the smallest multiple of 8 px holding the rotated patch inside the
+estimator's disc.
+
+``python -m studies.sizing`` or ``hpjax study sizing [--quick] [--out DIR]``.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import functools
+import math
+import time as _time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import hpjax
+from hpjax._progress import Progress
+from hpjax.bounds import noise_free_image
+from hpjax.render import expose
+
+NAME = "sizing"
+
+PATCH_ESTIMATOR = hpjax.EstimatorConfig(
+    border_margin=-0.5, blur_margin=0.0, id_margin=0.0, corner_margin=-100.0,
+    symmetric_border=-0.5, symmetric_corner=-100.0)
+"""The estimator's defaults, with its periodic-area mask set to a finder-less patch: the mask
+edge (50 %) on the patch edge (border = −taper/2), no finder corners (a corner margin of −100
+modules puts them outside any patch), no ID-row margin, no blur margin."""
+
+
+class DotPatch(hpjax.HPCode):
+    """A finder-less P×P dot patch on N = 2P − 1 modules (dots at even rows and columns).
+
+    Renders through :func:`hpjax.render` like an :class:`hpjax.HPCode` (the renderer reads only
+    ``n_modules``, ``module_size`` and ``modules``); it has no finders and no ID.
+    """
+
+    def __post_init__(self):
+        n = int(self.n_modules)
+        if n < 3 or n % 2 == 0:
+            raise ValueError(f"a dot patch needs an odd number of modules ≥ 3, got {n}")
+        object.__setattr__(self, "n_modules", n)
+        object.__setattr__(self, "period", float(self.period))
+        object.__setattr__(self, "marker_id", 0)
+
+    @property
+    def modules(self) -> np.ndarray:
+        r, c = np.indices((self.n_modules, self.n_modules))
+        return (r % 2 == 0) & (c % 2 == 0)
+
+    @property
+    def id_bits(self) -> int:
+        return 0
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """Study parameters (px, rad, DN)."""
+
+    periods: tuple[int, ...] = tuple(range(5, 32, 2))
+    n_poses: int = 100
+    pixel_period: float = 5.0
+    psf_sigma: float = 1.0
+    quadrature: int = 3
+    background: float = 1048.0
+    contrast: float = 2000.0
+    noise_std: float = 650.0
+    bits: int = 12
+    rough_xy: float = 0.1
+    rough_theta: float = 2e-3
+    n_crlb: int = 4
+    n_refine: int = 30
+    refine_periods: tuple[int, ...] = (5, 9, 17, 31)
+    batch_size: int = 10
+    seed: int = 0
+
+    @classmethod
+    def quick(cls) -> Config:
+        return cls(periods=(5, 17), n_poses=24, n_crlb=2, n_refine=12, refine_periods=(5, 17),
+                   batch_size=12)
+
+    def snapshot(self, p: int) -> int:
+        """Snapshot side (px): the rotated patch inside the estimator's disc (radius
+        S/2 − 3 − module) with a 3σ blur margin, rounded up to a multiple of 8."""
+        side = (2 * p - 1) * self.pixel_period / 2
+        need = side * math.sqrt(2) + 2 * (3 + self.pixel_period / 2 + 3 * self.psf_sigma) + 2
+        return int(8 * math.ceil(need / 8))
+
+    def cameras(self, p: int):
+        s = self.snapshot(p)
+        common = dict(pixel_size=1.0, psf_sigma=self.psf_sigma, background=self.background,
+                      contrast=self.contrast, quadrature=self.quadrature)
+        return (hpjax.Camera((s, s), **common),
+                hpjax.Camera((s, s), **common, read_noise=self.noise_std, bits=self.bits))
+
+    def condition(self) -> str:
+        return (f"finder-less P×P dot patch, pixel period {self.pixel_period:g} px, PSF σ "
+                f"{self.psf_sigma:g} px, snapshot {self.snapshot(min(self.periods))}…"
+                f"{self.snapshot(max(self.periods))} px, random position and angle, rough pose "
+                f"truth + N(0, {self.rough_xy:g} px / {1e3 * self.rough_theta:g} mrad); noisy: "
+                f"12-bit, white Gaussian noise std {self.noise_std:g} DN (the paper's "
+                f"'magnitude 650') on 0…4095, contrast {self.contrast:g} DN, background "
+                f"{self.background:g} DN")
+
+
+def poses(cfg: Config, p: int, key):
+    """Truth and rough poses (snapshot px, rad), (n_poses,) each, for count ``p``."""
+    s = cfg.snapshot(p)
+    k = jax.random.split(key, 4)
+    n = cfg.n_poses
+    x = s / 2 + jax.random.uniform(k[0], (n,), minval=-1.0, maxval=1.0)
+    y = s / 2 + jax.random.uniform(k[1], (n,), minval=-1.0, maxval=1.0)
+    th = jax.random.uniform(k[2], (n,), minval=-math.pi, maxval=math.pi)
+    e = jax.random.normal(k[3], (3, n))
+    truth = hpjax.Pose(x, y, th)
+    rough = hpjax.Pose(x + cfg.rough_xy * e[0], y + cfg.rough_xy * e[1],
+                       th + cfg.rough_theta * e[2])
+    return truth, rough
+
+
+@functools.lru_cache(maxsize=64)
+def _pipeline(cfg: Config, p: int):
+    """jit(lax.map(render → noise → estimate ×2)) for count ``p`` (one compilation per P)."""
+    code = DotPatch(2 * p - 1, cfg.pixel_period)
+    ideal, noisy = cfg.cameras(p)
+
+    def one(args):
+        truth, rough, key = args
+        img = hpjax.render(code, truth, ideal)
+        out = []
+        for im in (img, expose(img, noisy, key)):
+            e = hpjax.estimate(im, rough, cfg.pixel_period, n_modules=code.n_modules,
+                               config=PATCH_ESTIMATOR)
+            out.append((jnp.stack([e.pose.x, e.pose.y, e.pose.theta]), e.pixel_period,
+                        e.status))
+        return out, img
+
+    @jax.jit
+    def run_all(truth, rough, keys):
+        (perfect, noisy_), imgs = jax.lax.map(one, (truth, rough, keys),
+                                              batch_size=cfg.batch_size)
+        return perfect, noisy_
+
+    return run_all
+
+
+def _angle(d):
+    return np.angle(np.exp(1j * np.asarray(d)))
+
+
+def ml_fit(image, start, cfg: Config, p: int, iterations: int = 4):
+    """Maximum-likelihood pose of a patch in a noisy snapshot (Gauss–Newton).
+
+    The model is the renderer's noise-free image (:func:`hpjax.bounds.noise_free_image`, the
+    forward model of :func:`hpjax.refine` and :func:`hpjax.crlb`); the parameters are x, y (px),
+    θ (rad), the pixel size, the background and the contrast (DN) — the CRLB's parameters —
+    scaled to O(1) as in :func:`hpjax.refine` (offsets in px, R·Δθ and R·Δlog s with R the
+    patch's half side in px, ΔDN / contrast); residuals are divided by the noise std, so for
+    Gaussian noise the least-squares solution is the ML estimate. From the phase estimate the
+    problem is nearly linear at the noise scale, so a few undamped Gauss–Newton steps converge
+    (linearly: each step ≈ ¼ of the previous at P = 5, 1 % at P = 17); the last step's x, y
+    size (px) is returned, ≪ the CRLB when converged. :func:`hpjax.refine` does the
+    same with Levenberg–Marquardt for an HP code, but cannot take a finder-less patch (it
+    rebuilds the layout from the marker's N). ``start`` = (x, y, θ, pixel size). Returns
+    (x, y, θ) and the last step (px).
+    """
+    from hpjax.render._optics import window_half_width  # the renderer's module window
+
+    code = DotPatch(2 * p - 1, cfg.pixel_period)
+    _, cam = cfg.cameras(p)
+    shape = cam.shape
+    hs = (window_half_width(code, 1.05, cfg.psf_sigma),)
+    std = math.sqrt(cfg.noise_std**2 + 1 / 12)
+    radius = code.size / 2
+    x0, y0, th0, s0 = start
+    b0, c0 = cfg.background, cfg.contrast
+
+    def unpack(q):
+        return (x0 + q[0], y0 + q[1], th0 + q[2] / radius, s0 * jnp.exp(q[3] / radius),
+                b0 + c0 * q[4], c0 * (1 + q[5]))
+
+    def residuals(q):
+        x, y, th, s, b, c = unpack(q)
+        model = noise_free_image((code,), (hpjax.Pose(x, y, th),), shape, pixel_size=s,
+                                 psf_sigma=cfg.psf_sigma, background=b, contrast=c, sign=1.0,
+                                 quadrature=cfg.quadrature, hs=hs)
+        return ((image - model) / std).reshape(-1)
+
+    def step(q, _):
+        r, lin = jax.linearize(residuals, q)
+        jac = jax.vmap(lin, out_axes=1)(jnp.eye(6, dtype=q.dtype))
+        dq = jnp.linalg.solve(jac.T @ jac, jac.T @ r)
+        return q - dq, jnp.max(jnp.abs(dq[:2]))
+
+    q, steps = jax.lax.scan(step, jnp.zeros(6, image.dtype), None, length=iterations)
+    x, y, th, _, _, _ = unpack(q)
+    return jnp.stack([x, y, th]), steps[-1]
+
+
+@functools.lru_cache(maxsize=64)
+def _refiner(cfg: Config, p: int):
+    _, noisy = cfg.cameras(p)
+
+    def one(args):
+        truth, start, key = args
+        img = hpjax.render(DotPatch(2 * p - 1, cfg.pixel_period), truth, noisy, key=key)
+        return ml_fit(img, start, cfg, p)
+
+    @jax.jit
+    def run_all(truth, start, keys):
+        return jax.lax.map(one, (truth, start, keys), batch_size=min(cfg.batch_size, 4))
+
+    return run_all
+
+
+@dataclasses.dataclass
+class Results:
+    config: Config
+    periods: np.ndarray  # (P,)
+    err_perfect: np.ndarray  # (P, n_poses, 3) px, px, rad
+    err_noisy: np.ndarray  # (P, n_poses, 3)
+    err_refined: np.ndarray  # (P, n_refine, 3)
+    ok_noisy: np.ndarray  # (P, n_poses) estimator status ok
+    refine_ok: np.ndarray  # (P, n_refine) converged: last Gauss–Newton step < 0.05 CRLB
+    crlb: np.ndarray  # (P, 3) mean bound over n_crlb poses: x, y (px), θ (rad)
+    times: dict  # seconds: sweep, crlb, refine, total
+
+
+def _std(e):
+    return np.sqrt(np.mean(e**2, axis=-2))  # rms about the truth (the error's std and bias)
+
+
+def run(config: Config, progress: bool = True) -> Results:
+    """The sweep (perfect and noisy), the bound, and the ML refinement, count by count."""
+    cfg = config
+    t0 = _time.perf_counter()
+    key = jax.random.key(cfg.seed)
+    P = len(cfg.periods)
+    ep = np.empty((P, cfg.n_poses, 3))
+    en = np.empty((P, cfg.n_poses, 3))
+    er = np.full((P, cfg.n_refine, 3), np.nan)
+    okn = np.empty((P, cfg.n_poses), bool)
+    rok = np.zeros((P, cfg.n_refine), bool)
+    bounds = np.empty((P, 3))
+    t_sweep = t_crlb = t_ref = 0.0
+    with Progress(P, NAME, unit="counts", enabled=progress) as bar:
+        for i, p in enumerate(cfg.periods):
+            key, kp, kn = jax.random.split(key, 3)
+            truth, rough = poses(cfg, p, kp)
+            keys = jax.random.split(kn, cfg.n_poses)
+            t = _time.perf_counter()
+            (pp, _, _), (pn, period_n, status_n) = _pipeline(cfg, p)(truth, rough, keys)
+            tr = np.stack([np.asarray(truth.x), np.asarray(truth.y), np.asarray(truth.theta)],
+                          axis=-1)
+            for out, est in ((ep, pp), (en, pn)):
+                d = np.asarray(est) - tr
+                d[:, 2] = _angle(d[:, 2])
+                out[i] = d
+            okn[i] = np.asarray(status_n) == 0
+            t_sweep += _time.perf_counter() - t
+
+            t = _time.perf_counter()
+            code = DotPatch(2 * p - 1, cfg.pixel_period)
+            _, cam = cfg.cameras(p)
+            sub = hpjax.Pose(truth.x[:cfg.n_crlb], truth.y[:cfg.n_crlb],
+                             truth.theta[:cfg.n_crlb])
+            bounds[i] = np.asarray(hpjax.crlb(code, sub, cam).std[:, :3]).mean(axis=0)
+            t_crlb += _time.perf_counter() - t
+
+            if cfg.n_refine and p in cfg.refine_periods:
+                t = _time.perf_counter()
+                m = cfg.n_refine
+                pn = np.asarray(pn)
+                start = (jnp.asarray(pn[:m, 0]), jnp.asarray(pn[:m, 1]), jnp.asarray(pn[:m, 2]),
+                         jnp.asarray(cfg.pixel_period / np.asarray(period_n)[:m]))
+                tsub = hpjax.Pose(truth.x[:m], truth.y[:m], truth.theta[:m])
+                fit, last = _refiner(cfg, p)(tsub, start, keys[:m])
+                d = np.asarray(fit) - tr[:m]
+                d[:, 2] = _angle(d[:, 2])
+                er[i] = d
+                rok[i] = np.asarray(last) < 0.05 * bounds[i, :2].min()  # converged
+                t_ref += _time.perf_counter() - t
+            bar.update(1)
+    return Results(config=cfg, periods=np.asarray(cfg.periods), err_perfect=ep, err_noisy=en,
+                   err_refined=er, ok_noisy=okn, refine_ok=rok, crlb=bounds,
+                   times=dict(sweep=t_sweep, crlb=t_crlb, refine=t_ref,
+                              total=_time.perf_counter() - t0))
+
+
+COLUMNS = ("periods", "n_modules", "snapshot_px", "condition", "n", "std_x_px", "std_y_px",
+           "std_theta_rad", "crlb_x_px", "crlb_y_px", "crlb_theta_rad", "ratio_x", "ratio_y",
+           "ratio_theta", "max_abs_xy_px", "n_ok", "noise")
+
+
+def table(results: Results) -> list[dict]:
+    """One row per count and condition: rms errors (about the truth), CRLB, ratios."""
+    r = results
+    cfg = r.config
+    noise = (f"white Gaussian std {cfg.noise_std:g} DN on 0..4095 (12-bit), contrast "
+             f"{cfg.contrast:g} DN, background {cfg.background:g} DN")
+    rows = []
+    quant = math.sqrt((1 / 12) / (cfg.noise_std**2 + 1 / 12))
+    for i, p in enumerate(r.periods):
+        for cond, e, ok, bound in (
+            ("perfect", r.err_perfect[i], np.ones(cfg.n_poses, bool), r.crlb[i] * quant),
+            ("noisy", r.err_noisy[i], r.ok_noisy[i], r.crlb[i]),
+            ("refined", r.err_refined[i], r.refine_ok[i], r.crlb[i]),
+        ):
+            if cond == "refined" and not (cfg.n_refine and int(p) in cfg.refine_periods):
+                continue
+            sd = _std(e)
+            row = dict(periods=int(p), n_modules=2 * int(p) - 1, snapshot_px=cfg.snapshot(int(p)),
+                       condition=cond, n=len(e), std_x_px=sd[0], std_y_px=sd[1],
+                       std_theta_rad=sd[2], crlb_x_px=bound[0], crlb_y_px=bound[1],
+                       crlb_theta_rad=bound[2], max_abs_xy_px=float(np.max(np.abs(e[:, :2]))),
+                       n_ok=int(np.sum(ok)),
+                       noise="none (float image; CRLB column: 12-bit rounding alone)"
+                       if cond == "perfect" else noise)
+            if cond != "perfect":
+                row.update(ratio_x=sd[0] / bound[0], ratio_y=sd[1] / bound[1],
+                           ratio_theta=sd[2] / bound[2])
+            rows.append(row)
+    return rows
+
+
+def write_csv(results: Results, path: str | Path) -> Path:
+    """One row per count × condition (perfect, noisy, refined): rms error of x, y (px), θ (rad)
+    over the poses, the CRLB (for "perfect": the bound of 12-bit rounding noise alone), the
+    ratios, and what the noise is."""
+    path = Path(path)
+    with path.open("w", newline="") as fh:
+        w = csv.DictWriter(fh, COLUMNS)
+        w.writeheader()
+        for row in table(results):
+            w.writerow({k: (f"{float(v):.6g}" if isinstance(v, (float, np.floating)) else v)
+                        for k, v in row.items()})
+    return path
+
+
+def plot(results: Results, path: str | Path) -> Path:
+    """Fig. 4: rms position and angle error vs periods, perfect/noisy/refined, with the CRLB."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    r = results
+    cfg = r.config
+    path = Path(path)
+    rows = table(r)
+    fig, ax = plt.subplots(1, 2, figsize=(13, 5.5))
+    P = r.periods
+
+    def col(cond, name):
+        return np.array([row[name] for row in rows if row["condition"] == cond])
+
+    labels = dict(perfect="perfect (noise-free)", noisy="noisy: phase estimator",
+                  refined="noisy: + ML refinement")
+    for k, (name, unit) in enumerate((("xy", "px"), ("theta", "rad"))):
+        a = ax[k]
+        for cond, style in (("perfect", "o-"), ("noisy", "s-"), ("refined", "^")):
+            if not any(row["condition"] == cond for row in rows):
+                continue
+            y = (np.hypot(col(cond, "std_x_px"), col(cond, "std_y_px")) / math.sqrt(2)
+                 if name == "xy" else col(cond, "std_theta_rad"))
+            a.semilogy(col(cond, "periods"), y, style, ms=5, label=labels[cond])
+        b = (np.hypot(col("noisy", "crlb_x_px"), col("noisy", "crlb_y_px")) / math.sqrt(2)
+             if name == "xy" else col("noisy", "crlb_theta_rad"))
+        a.semilogy(P, b, "k--", lw=1, label="CRLB, noisy")
+        q = (col("perfect", "crlb_x_px") if name == "xy" else col("perfect", "crlb_theta_rad"))
+        a.semilogy(P, q, "k:", lw=1, label="CRLB, 12-bit rounding alone")
+        a.set(xlabel="number of periods P", ylabel=f"rms error ({unit})",
+              title="position (x, y rms)" if name == "xy" else "orientation")
+        a.axvline(17, color="grey", lw=0.5)
+        a.grid(True, which="both", lw=0.3)
+        a.legend(fontsize=8)
+    text = cfg.condition() + f"; {cfg.n_poses} poses per count"
+    cut = text.find("; noisy")
+    fig.suptitle(text[:cut] + "\n" + text[cut + 2:], fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def summary_lines(results: Results) -> list[str]:
+    out = [f"{'P':>3} {'perfect x,y (px)':>20} {'θ (rad)':>9} | noisy/CRLB x y θ | "
+           "refined/CRLB x y θ"]
+    rows = table(results)
+    for p in results.periods:
+        pr = {row["condition"]: row for row in rows if row["periods"] == p}
+        f, n = pr["perfect"], pr["noisy"]
+        line = (f"{p:3d} {f['std_x_px']:9.2e} {f['std_y_px']:9.2e} {f['std_theta_rad']:9.2e} | "
+                f"{n['ratio_x']:4.2f} {n['ratio_y']:4.2f} {n['ratio_theta']:4.2f}")
+        if "refined" in pr:
+            g = pr["refined"]
+            line += f"    | {g['ratio_x']:4.2f} {g['ratio_y']:4.2f} {g['ratio_theta']:4.2f}"
+        out.append(line)
+    t = results.times
+    out.append(f"wall time {t['total']:.0f} s (sweep {t['sweep']:.0f} s, CRLB {t['crlb']:.0f} s, "
+               f"ML refinement {t['refine']:.0f} s)")
+    return out
+
+
+def main(quick: bool = False, out: str | Path = ".", devices: int | None = None) -> list[Path]:
+    """Run, write ``sizing.csv`` and ``sizing.png`` into ``out`` and print the table and the
+    wall time (``devices`` is unused)."""
+    cfg = Config.quick() if quick else Config()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    results = run(cfg)
+    paths = [write_csv(results, out / f"{NAME}.csv"), plot(results, out / f"{NAME}.png")]
+    for line in summary_lines(results):
+        print(line)
+    return paths
+
+
+if __name__ == "__main__":  # pragma: no cover
+    import sys
+
+    main(quick="--quick" in sys.argv)
