@@ -25,10 +25,12 @@ def sample_bilinear(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarr
     return np.where(inside, v, np.nan)
 
 
-def module_levels(image, n_modules, x, y, theta, module_px, samples: int = 5) -> np.ndarray:
-    """Mean image level over the central 70 % of every module, N×N [row, col] (NaN outside)."""
+def module_levels(image, n_modules, x, y, theta, module_px, samples: int = 5,
+                  extent: float = 0.7) -> np.ndarray:
+    """Mean image level over the central ``extent`` (fraction of the side) of every module,
+    N×N [row, col] (NaN outside)."""
     idx = np.arange(n_modules) - (n_modules - 1) / 2
-    off = (np.arange(samples) - (samples - 1) / 2) / samples * 0.7  # within ±0.35 module
+    off = (np.arange(samples) - (samples - 1) / 2) / samples * extent  # within ±extent/2
     uu = idx[None, :, None, None] + off[None, None, None, :]
     vv = idx[:, None, None, None] + off[None, None, :, None]
     uu, vv = np.broadcast_arrays(uu, vv)
@@ -75,6 +77,9 @@ def decode(image, n_modules, x, y, theta, module_px, polarity):
     grid, _ = read_grid(levels, n_modules, polarity)
     if grid is None:
         return -1, 0.0, 0.0
+    # the ID bits and their references are averaged over whole modules: their neighbours are
+    # gaps, so the whole module holds the dot's signal (≈ 1.4× the SNR of the central 70 %)
+    levels = module_levels(image, n_modules, x, y, theta, module_px, extent=1.0)
     if polarity == "dark":
         levels = -levels
     cols = id_bit_columns(n_modules)

@@ -66,7 +66,17 @@ class EstimatorConfig(eqx.Module):
     taper : width (modules) of the mask's soft edges.
     symmetric_border, symmetric_corner, symmetric_taper : the same for the symmetric passes'
         mask (None: as above). Its edges are erf-shaped, so its pixel samples keep the mask's
-        symmetry; border 2 keeps the ID row (and its blur) out.
+        symmetry; its border (with ``blur_margin``) keeps the ID row and its mirror out.
+    symmetric_side_border : border (modules) of the symmetric mask at the two sides that carry
+        no ID (None: ``symmetric_border``). At 0 the mask ends at the code's edge (a negative
+        border reaches into the background: ≈ 2 % less noise on isolated codes, but a neighbouring
+        code a module away then biases the centre by ≈ 1e-3 px).
+    symmetric_mask : corners the symmetric mask removes: "all" four 8×8 corners, or "pair" —
+        only the corner finder and its mirror, keeping the right and bottom finders (each
+        other's mirror image): ≈ 5 % less noise in x, y, but the finders' sharp edges bias the
+        centre by up to 1e-3 px at 5 px periods (0.3 % of a period), so not the default.
+    slope_corners : corners removed in the frequency passes: "finders" (the three finders; the
+        bottom-right corner is plain dots and lengthens the lever arm for θ) or "all".
     min_peak : smallest accepted fraction of the snapshot's AC energy in the fundamental band.
     max_residual : largest accepted weighted rms phase residual of a plane fit (rad).
     """
@@ -79,14 +89,26 @@ class EstimatorConfig(eqx.Module):
     symmetric_passes: int = eqx.field(static=True, default=2)
     border_margin: float = eqx.field(static=True, default=1.0)
     blur_margin: float = eqx.field(static=True, default=2.0)
-    id_margin: float = eqx.field(static=True, default=1.5)
+    id_margin: float = eqx.field(static=True, default=2.0)
     corner_margin: float = eqx.field(static=True, default=1.0)
     taper: float = eqx.field(static=True, default=1.0)
     symmetric_border: float | None = eqx.field(static=True, default=1.5)
-    symmetric_corner: float | None = eqx.field(static=True, default=1.0)
+    symmetric_corner: float | None = eqx.field(static=True, default=0.0)
     symmetric_taper: float | None = eqx.field(static=True, default=1.0)
+    symmetric_side_border: float | None = eqx.field(static=True, default=0.0)
+    symmetric_mask: str = eqx.field(static=True, default="all")
+    slope_corners: str = eqx.field(static=True, default="finders")
     min_peak: float = eqx.field(static=True, default=1e-3)
     max_residual: float = eqx.field(static=True, default=1.0)
+
+    def __check_init__(self):
+        for name, allowed in (("window", ("tukey", "hann")), ("symmetric_mask", ("all", "pair")),
+                              ("slope_corners", ("finders", "all"))):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"EstimatorConfig.{name} must be one of {allowed}, got "
+                                 f"{getattr(self, name)!r}")
+        if self.iterations < 1:
+            raise ValueError(f"EstimatorConfig.iterations must be ≥ 1, got {self.iterations}")
 
 
 class PhaseEstimate(eqx.Module):
@@ -126,14 +148,22 @@ def periodic_area_weight(u, v, n_modules: int, config: EstimatorConfig, symmetri
                          module_px=None):
     """Soft mask (0…1) of the periodic area at code-frame points (u, v) in module units.
 
-    Point-symmetric about the code centre: the code square less a border, less all four 8×8
-    corner squares (three finders with their separators, and the mirror of the corner finder).
+    Frequency passes (``symmetric=False``): the code square less a border (and the ID row's
+    extra margin) less the three finder corners (8×8 modules with their separators); the
+    bottom-right corner holds plain dots and stays (see ``slope_corners``).
+
+    Symmetric passes: a mask that is point-symmetric about the code centre and covers only
+    point-symmetric content: the code square less the ID row and its mirror (the last row) and
+    less all four corners (or, with ``symmetric_mask="pair"``, only the corner finder and its
+    mirror: the right and bottom finders are each other's mirror image). The sides carry no ID
+    and need no border.
     For N < 33 the margins and taper shrink (down to ¼ at N = 17) so that some area is left.
     """
     half = n_modules / 2
     # small codes (N < 33) are mostly finders: shrink the margins so some area is left
     shrink = min(1.0, max(0.25, (n_modules - 17) / 16))
     taper, border, corner = config.taper, config.border_margin, config.corner_margin
+    side = border
     if symmetric:
         if config.symmetric_taper is not None:
             taper = config.symmetric_taper
@@ -141,18 +171,30 @@ def periodic_area_weight(u, v, n_modules: int, config: EstimatorConfig, symmetri
             border = config.symmetric_border
         if config.symmetric_corner is not None:
             corner = config.symmetric_corner
+        side = border if config.symmetric_side_border is None else config.symmetric_side_border
     step = _erf_step if symmetric else _smooth_step
-    if module_px is not None:  # the blur of the ID row reaches a fixed distance in pixels
-        border = border + config.blur_margin / module_px
+    blur = 0.0 if module_px is None else config.blur_margin / module_px
+    # the blur of the ID row reaches a fixed distance in pixels; the sides carry no ID
+    side_blur = blur if not symmetric or config.symmetric_side_border is None else 0.0
     tw = taper * shrink
-    inner = half - border * shrink - tw / 2
-    body = step((inner - jnp.abs(u)) / tw) * step((inner - jnp.abs(v)) / tw)
+    inner_v = half - (border + blur) * shrink - tw / 2
+    inner_u = half - (side + side_blur) * shrink - tw / 2
+    body = step((inner_u - jnp.abs(u)) / tw) * step((inner_v - jnp.abs(v)) / tw)
     if not symmetric and config.id_margin:  # the ID row (v < 0) only: slopes need no symmetry
-        body = body * step((inner - config.id_margin + v) / tw)
+        body = body * step((inner_v - config.id_margin + v) / tw)
     corner_edge = max(half - (FINDER_SIZE + 1) - corner * shrink - tw / 2, 1.0)
-    cu = step((jnp.abs(u) - corner_edge) / tw)
-    cv = step((jnp.abs(v) - corner_edge) / tw)
-    return body * (1 - cu * cv)
+    u_neg, u_pos = step((-u - corner_edge) / tw), step((u - corner_edge) / tw)
+    v_neg, v_pos = step((-v - corner_edge) / tw), step((v - corner_edge) / tw)
+    # corners: top-left = corner finder, top-right = right finder, bottom-left = bottom finder,
+    # bottom-right = plain dots
+    pair = u_neg * v_neg + u_pos * v_pos
+    if symmetric:
+        corners = pair if config.symmetric_mask == "pair" else pair + u_pos * v_neg + u_neg * v_pos
+    else:
+        corners = u_neg * v_neg + u_pos * v_neg + u_neg * v_pos
+        if config.slope_corners == "all":
+            corners = corners + u_pos * v_pos
+    return body * (1 - corners)
 
 
 def _erf_step(t):
@@ -192,11 +234,13 @@ def _plane_fit(field, k, xs, ys, weight_mask):
     weights and the weighted rms residual (rad).
     """
     demod = field * jnp.exp(-1j * (k[0] * xs + k[1] * ys))
-    w = weight_mask * jnp.abs(demod) ** 2
+    # |z|² and a guarded angle: exact zeros of the field must not give NaN derivatives
+    w = weight_mask * (demod.real**2 + demod.imag**2)
     sw = jnp.sum(w)
     ref = jnp.sum(w * demod)
     ref = ref / (jnp.abs(ref) + jnp.finfo(xs.dtype).tiny)
-    psi = jnp.angle(demod * jnp.conj(ref))
+    rotated = demod * jnp.conj(ref)
+    psi = jnp.angle(jnp.where(rotated == 0, 1, rotated))
     # centred, scaled coordinates (float32 needs them)
     scale = xs.shape[0]
     xm = jnp.sum(w * xs) / sw
