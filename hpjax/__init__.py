@@ -3,6 +3,7 @@
 from importlib.metadata import PackageNotFoundError, version
 
 from . import sensor as sensor
+from . import servo as servo
 from ._pose import Pose as Pose
 from ._pose import wrap_angle as wrap_angle
 from .bounds import CRLB as CRLB
