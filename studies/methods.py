@@ -1,5 +1,4 @@
-"""Finder edges, intensity centroid and phase on a nm square signal (André et al., T-ASE 2022,
-Fig. 5).
+"""Finder edges, centroid and phase on a nm square signal (André et al., T-ASE 2022, Fig. 5).
 
 The published set-up, simulated (``studies/_microscope.py``): a 5× objective on 3.45 µm pixels
 (0.69 µm/px), an N = 33 code (17 periods of 40 µm), 12-bit frames at 20 fps. The code moves

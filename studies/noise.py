@@ -1,5 +1,4 @@
-"""Static noise, linearity and resolution of the phase method (André et al., T-ASE 2022, Table I
-and Fig. 6).
+"""Static noise, linearity, resolution of the phase method (André et al. 2022, Table I, Fig. 6).
 
 Set-up of ``studies/_microscope.py`` (5× objective, 0.69 µm/px, N = 33 code of 40 µm period,
 12-bit, 20 fps); every measurement is :func:`hpjax.estimate` on a 1024 px snapshot placed by the

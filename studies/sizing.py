@@ -1,5 +1,4 @@
-"""How many periods a code needs: pose error against the number of periods P (André et al.,
-IEEE T-ASE 2022, Fig. 4), with the Cramér–Rao bound of every condition.
+"""Pose error against the number of periods, with the CRLB (André et al., T-ASE 2022, Fig. 4).
 
 For each P (5…31, odd), ``n_poses`` images of a code at a random sub-pixel position and a random
 angle, each image rendered once (hpjax renderer) and measured twice by :func:`hpjax.estimate`:
@@ -20,7 +19,8 @@ and 7 cannot be HP codes. The sweep therefore uses, at every P, a finder-less P�
 (:class:`DotPatch`): the quantity studied is the periodic area's size; the finders only give the
 rough pose, which the study takes from the truth plus a realistic coarse-detection error
 (σ = 0.1 px, 2 mrad). The estimator is told the layout through its mask options (the whole
-N×N square, no finder corners, no ID row: ``PATCH_ESTIMATOR``); everything else is its default.
+N×N square, no finder corners, no ID row: :func:`patch_estimator`); everything else is its
+default.
 
 VERNIER-like conditions: pixel period 5 px (2.5 px modules), Gaussian PSF σ = 1 px, 4×4-node
 pixel-aperture quadrature → here 3×3 (``quadrature=3``: 1.3e-6 of the contrast from 4×4, 1.5×
@@ -50,12 +50,20 @@ from hpjax.render import expose
 
 NAME = "sizing"
 
-PATCH_ESTIMATOR = hpjax.EstimatorConfig(
-    border_margin=-0.5, blur_margin=0.0, id_margin=0.0, corner_margin=-100.0,
-    symmetric_border=-0.5, symmetric_corner=-100.0)
-"""The estimator's defaults, with its periodic-area mask set to a finder-less patch: the mask
-edge (50 %) on the patch edge (border = −taper/2), no finder corners (a corner margin of −100
-modules puts them outside any patch), no ID-row margin, no blur margin."""
+def patch_estimator(n_modules: int) -> hpjax.EstimatorConfig:
+    """The estimator's defaults, with its periodic-area mask set to a finder-less patch of
+    ``n_modules``: the whole square (the mask's 50 % edge on the patch edge: border = −taper/2),
+    no finder corners (a corner margin of −100 modules puts them outside any patch), no ID-row
+    or blur margin, and a 1-module taper at every N. The estimator shrinks margins and taper by
+    s = min(1, max(¼, (N − 17)/16)) for small HP codes (:func:`periodic_area_weight` in
+    ``hpjax/estimate/_phase.py``), which a patch has no finders to need, so the taper is given
+    as 1/s (a ¼-module taper instead costs 100× in perfect-image accuracy at P = 5: 1e-3 px).
+    """
+    s = min(1.0, max(0.25, (n_modules - 17) / 16))
+    t = 1.0 / s
+    return hpjax.EstimatorConfig(
+        border_margin=-t / 2, blur_margin=0.0, id_margin=0.0, corner_margin=-100.0 / s, taper=t,
+        symmetric_border=-t / 2, symmetric_corner=-100.0 / s, symmetric_taper=t)
 
 
 class DotPatch(hpjax.HPCode):
@@ -160,7 +168,7 @@ def _pipeline(cfg: Config, p: int):
         out = []
         for im in (img, expose(img, noisy, key)):
             e = hpjax.estimate(im, rough, cfg.pixel_period, n_modules=code.n_modules,
-                               config=PATCH_ESTIMATOR)
+                               config=patch_estimator(code.n_modules))
             out.append((jnp.stack([e.pose.x, e.pose.y, e.pose.theta]), e.pixel_period,
                         e.status))
         return out, img
@@ -178,7 +186,7 @@ def _angle(d):
     return np.angle(np.exp(1j * np.asarray(d)))
 
 
-def ml_fit(image, start, cfg: Config, p: int, iterations: int = 4):
+def ml_fit(image, start, cfg: Config, p: int, iterations: int | None = None):
     """Maximum-likelihood pose of a patch in a noisy snapshot (Gauss–Newton).
 
     The model is the renderer's noise-free image (:func:`hpjax.bounds.noise_free_image`, the
@@ -191,8 +199,8 @@ def ml_fit(image, start, cfg: Config, p: int, iterations: int = 4):
     (linearly: each step ≈ ¼ of the previous at P = 5, 1 % at P = 17); the last step's x, y
     size (px) is returned, ≪ the CRLB when converged. :func:`hpjax.refine` does the
     same with Levenberg–Marquardt for an HP code, but cannot take a finder-less patch (it
-    rebuilds the layout from the marker's N). ``start`` = (x, y, θ, pixel size). Returns
-    (x, y, θ) and the last step (px).
+    rebuilds the layout from the marker's N). ``start`` = (x, y, θ, pixel size); ``iterations``
+    None: 4 for P ≤ 9, else 3. Returns (x, y, θ) and the last step (px).
     """
     from hpjax.render._optics import window_half_width  # the renderer's module window
 
@@ -222,6 +230,8 @@ def ml_fit(image, start, cfg: Config, p: int, iterations: int = 4):
         dq = jnp.linalg.solve(jac.T @ jac, jac.T @ r)
         return q - dq, jnp.max(jnp.abs(dq[:2]))
 
+    if iterations is None:
+        iterations = 4 if p <= 9 else 3
     q, steps = jax.lax.scan(step, jnp.zeros(6, image.dtype), None, length=iterations)
     x, y, th, _, _, _ = unpack(q)
     return jnp.stack([x, y, th]), steps[-1]

@@ -141,12 +141,12 @@ def sizing_quick(tmp_path_factory):
 
 
 def test_sizing_quick(sizing_quick):
-    """P = 5 and 17, 24 poses: perfect < 0.01 px at P = 5, ≤ 1e-4 px / 5e-6 rad at P = 17;
+    """P = 5 and 17, 24 poses: perfect < 1e-3 px at P = 5 (issue: 0.01), ≤ 1e-4 px / 5e-6 rad at 17;
     noisy estimator and ML refinement against the CRLB (loose bars: 24 and 12 poses)."""
     paths, rows = sizing_quick
     assert [p.name for p in paths] == ["sizing.csv", "sizing.png"]
     row = {(int(r["periods"]), r["condition"]): r for r in rows}
-    assert _f(row[5, "perfect"]["std_x_px"]) < 0.01 and _f(row[5, "perfect"]["std_y_px"]) < 0.01
+    assert _f(row[5, "perfect"]["std_x_px"]) < 1e-3 and _f(row[5, "perfect"]["std_y_px"]) < 1e-3
     assert _f(row[17, "perfect"]["std_x_px"]) <= 1e-4 and _f(row[17, "perfect"]["std_y_px"]) <= 1e-4
     assert _f(row[17, "perfect"]["std_theta_rad"]) <= 5e-6
     assert "650" in row[5, "noisy"]["noise"] and "2000" in row[5, "noisy"]["noise"]
