@@ -46,12 +46,13 @@ BITS = 12
 BACKGROUND = 800.0
 CONTRAST = 2000.0
 """Substrate and dot levels: 800 and 2800 DN of 4095."""
-GAIN = 0.38
-"""Equivalent photon level (electrons/DN): 1060 e⁻ at the dot level, calibrated (noise.py)."""
+GAIN = 0.33
+"""Equivalent photon level (electrons/DN): 920 e⁻ at the dot level (the full noise.py run's
+calibration: 0.327)."""
 READ_NOISE = 2.0
 """Read noise (DN)."""
-JITTER = (1.55, 2.22)
-"""Stage jitter std (nm) in x and y, calibrated (noise.py)."""
+JITTER = (1.43, 2.15)
+"""Stage jitter std (nm) in x and y (the full noise.py run's calibration)."""
 SHAPE = (1100, 1100)
 """Image (px): the code and a quiet zone at small angles."""
 ROTATION_SHAPE = (1400, 1400)

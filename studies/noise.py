@@ -340,7 +340,7 @@ def plot(results: Results, path: str | Path) -> Path:
     for k, (axis, st) in enumerate(r.steps.items()):
         a = ax[k, 2]
         a.plot(st["measured"], ".", ms=3)
-        a.plot(st["commanded"], "k-", lw=0.8)
+        a.step(np.arange(len(st["commanded"])), st["commanded"], "k-", lw=0.8, where="mid")
         worst = min(row["ratio_se"] for row in st["rows"])
         a.set(xlabel="frame", ylabel=f"{axis} ({st['unit']})", title=(
             f"{st['amplitude']:g} {st['unit']} steps: "
