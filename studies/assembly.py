@@ -26,7 +26,6 @@ code (the neighbour moves an estimate by ≈ 1e-7 px) and makes one tuning step 
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import time
 from collections.abc import Callable
@@ -37,6 +36,7 @@ import jax
 import numpy as np
 
 from hpjax import servo
+from studies._common import write_rows
 
 NAME = "assembly"
 RUNS = ("A", "B")
@@ -175,13 +175,7 @@ def write_csv(results: Results, path: str | Path) -> Path:
         rows.append(dict(kind="tune", frame=int(t.settle_frames[it]), gamma_per_s=t.gains[it],
                          objective=t.objectives[it], slope=t.slopes[it],
                          **_xyz("e", t.final_error[it])))
-    with path.open("w", newline="") as fh:
-        w = csv.DictWriter(fh, COLUMNS)
-        w.writeheader()
-        for row in rows:
-            w.writerow({key: (f"{float(v):.8g}" if isinstance(v, (float, np.floating)) else v)
-                        for key, v in row.items()})
-    return path
+    return write_rows(path, COLUMNS, rows, digits=8)
 
 
 def plot(results: Results, path: str | Path) -> Path:

@@ -11,7 +11,6 @@ reported standard errors are honest (SE / observed scatter ≈ 1, 1σ coverage �
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import functools
 from collections.abc import Callable
@@ -23,6 +22,7 @@ import numpy as np
 
 from hpjax import sensor
 from hpjax.sensor import simulate as sim
+from studies._common import write_rows
 
 NAME = "calibration"
 
@@ -208,13 +208,7 @@ def write_csv(results: Results, path: str | Path) -> Path:
         kind="montecarlo", k_N_per_m=r.config.stiffness + r.mc_k_mean_error, n=r.mc_n_fits,
         k_true_N_per_m=r.config.stiffness, se_ratio=r.mc_se_ratio, coverage=r.mc_coverage,
     ))
-    with path.open("w", newline="") as fh:
-        w = csv.DictWriter(fh, COLUMNS)
-        w.writeheader()
-        for row in rows:
-            w.writerow({k: (f"{float(v):.10g}" if isinstance(v, (float, np.floating)) else v)
-                        for k, v in row.items()})
-    return path
+    return write_rows(path, COLUMNS, rows, digits=10)
 
 
 def plot(results: Results, path: str | Path) -> Path:

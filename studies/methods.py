@@ -23,7 +23,6 @@ Noise: the camera noise and stage jitter calibrated on the published static std 
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 from pathlib import Path
 
@@ -32,6 +31,7 @@ import numpy as np
 
 from hpjax._progress import Progress
 from hpjax.estimate import centroid_centre
+from studies._common import run_and_write, write_rows
 
 from . import _microscope as mic
 
@@ -182,13 +182,7 @@ def write_csv(results: Results, path: str | Path) -> Path:
     for m in METHODS:
         rows.append(dict(kind="summary", method=m, smallest_resolved_nm=r.smallest[m],
                          noise_std_nm=r.noise_std[m], condition=condition(r.config)))
-    with path.open("w", newline="") as fh:
-        w = csv.DictWriter(fh, COLUMNS)
-        w.writeheader()
-        for row in rows:
-            w.writerow({k: (f"{float(v):.6g}" if isinstance(v, (float, np.floating)) else v)
-                        for k, v in row.items()})
-    return path
+    return write_rows(path, COLUMNS, rows, digits=6)
 
 
 def plot(results: Results, path: str | Path) -> Path:
@@ -244,13 +238,7 @@ def main(quick: bool = False, out: str | Path = ".", devices: int | None = None)
     """Run, write ``methods.csv`` and ``methods.png`` into ``out``; ``devices`` is unused (the
     frames are measured one snapshot batch at a time)."""
     cfg = Config.quick() if quick else Config()
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    results = run(cfg)
-    paths = [write_csv(results, out / f"{NAME}.csv"), plot(results, out / f"{NAME}.png")]
-    for line in summary_lines(results):
-        print(line)
-    return paths
+    return run_and_write(NAME, cfg, run, write_csv, plot, summary_lines, out)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -26,7 +26,6 @@ finders.
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import math
 import time as _time
@@ -37,6 +36,7 @@ import numpy as np
 
 import hpjax
 from hpjax._progress import Progress
+from studies._common import run_and_write, write_rows
 
 from . import _microscope as mic
 
@@ -293,13 +293,7 @@ def write_csv(results: Results, path: str | Path) -> Path:
                              measured=row["delta"], value=row["within_std"], unit=st["unit"],
                              ratio=row["ratio_std"], ratio_se=row["ratio_se"],
                              resolved=int(row["resolved"])))
-    with path.open("w", newline="") as fh:
-        w = csv.DictWriter(fh, COLUMNS)
-        w.writeheader()
-        for row in rows:
-            w.writerow({k: (f"{float(v):.8g}" if isinstance(v, (float, np.floating)) else v)
-                        for k, v in row.items()})
-    return path
+    return write_rows(path, COLUMNS, rows, digits=8)
 
 
 def caption(r: Results) -> str:
@@ -378,13 +372,7 @@ def summary_lines(results: Results) -> list[str]:
 def main(quick: bool = False, out: str | Path = ".", devices: int | None = None) -> list[Path]:
     """Run, write ``noise.csv`` and ``noise.png`` into ``out`` (``devices`` is unused)."""
     cfg = Config.quick() if quick else Config()
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    results = run(cfg)
-    paths = [write_csv(results, out / f"{NAME}.csv"), plot(results, out / f"{NAME}.png")]
-    for line in summary_lines(results):
-        print(line)
-    return paths
+    return run_and_write(NAME, cfg, run, write_csv, plot, summary_lines, out)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -32,7 +32,6 @@ estimator's disc.
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import functools
 import math
@@ -47,6 +46,7 @@ import hpjax
 from hpjax._progress import Progress
 from hpjax.bounds import noise_free_image
 from hpjax.render import expose
+from studies._common import run_and_write, write_rows
 
 NAME = "sizing"
 
@@ -368,13 +368,7 @@ def write_csv(results: Results, path: str | Path) -> Path:
     over the poses, the CRLB (for "perfect": the bound of 12-bit rounding noise alone), the
     ratios, and what the noise is."""
     path = Path(path)
-    with path.open("w", newline="") as fh:
-        w = csv.DictWriter(fh, COLUMNS)
-        w.writeheader()
-        for row in table(results):
-            w.writerow({k: (f"{float(v):.6g}" if isinstance(v, (float, np.floating)) else v)
-                        for k, v in row.items()})
-    return path
+    return write_rows(path, COLUMNS, table(results), digits=6)
 
 
 def plot(results: Results, path: str | Path) -> Path:
@@ -446,13 +440,7 @@ def main(quick: bool = False, out: str | Path = ".", devices: int | None = None)
     """Run, write ``sizing.csv`` and ``sizing.png`` into ``out`` and print the table and the
     wall time (``devices`` is unused)."""
     cfg = Config.quick() if quick else Config()
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    results = run(cfg)
-    paths = [write_csv(results, out / f"{NAME}.csv"), plot(results, out / f"{NAME}.png")]
-    for line in summary_lines(results):
-        print(line)
-    return paths
+    return run_and_write(NAME, cfg, run, write_csv, plot, summary_lines, out)
 
 
 if __name__ == "__main__":  # pragma: no cover
