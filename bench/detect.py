@@ -8,7 +8,10 @@ float32 on a 600×600 crop and pasted into a flat background, then shot + read n
 full frame would take minutes on a CPU). It times the first ``detect`` call (which compiles
 the fine estimator) apart from the steady-state calls (best of ``--repeats``), and one
 512×512 complex FFT (complex128: detect measures in float64 when x64 is on, as here) in the
-same run, and prints the ratios detect / FFT. No thresholds.
+same run, and prints the ratios detect / FFT, with a breakdown of the steady-state call into
+the coarse finder search, snapshot extraction, the fine estimator (``hpjax.estimate``) and ID
+decoding (each timed alone, best of ``--repeats``; "detect − fine" is what lies outside the
+estimator). No thresholds.
 """
 
 from __future__ import annotations
@@ -52,6 +55,36 @@ def build_image(seed: int = 0):
     return np.clip(np.rint(noisy), 0, FULL_SCALE), t_render
 
 
+def breakdown(image, repeats: int) -> dict[str, float]:
+    """Best times (s) of the stages of one steady-state ``detect`` call, each run alone."""
+    from hpjax.estimate import _detect as d
+
+    def best(fn):
+        fn()
+        return min(timed(fn)[0] for _ in range(max(1, repeats)))
+
+    def coarse():  # as detect does it: the reduced searches in turn, then the full one
+        for f in d.REDUCTIONS:
+            if min(image.shape) // f >= d.MIN_REDUCED_SIDE:
+                codes = d.coarse_codes_reduced(image, f)
+                if codes:
+                    return codes
+        return d.group_triples(d.find_finders(image))
+
+    codes = [c for c in coarse() if d._inside(image.shape, c)]
+    config = d.EstimatorConfig()
+    results = d._measure(image, codes, None, config)
+    size = results[0]["snapshot"]
+    t_coarse = best(coarse)
+    t_snap = best(lambda: [d.extract_snapshot(image, c.x, c.y, size) for c in codes])
+    t_measure = best(lambda: d._measure(image, codes, None, config))
+    t_decode = best(lambda: [d.decode(image, c.n_modules, r["x"], r["y"], r["theta"],
+                                      r["pixel_period"] / 2, c.polarity)
+                             for c, r in zip(codes, results, strict=True)])
+    return {"coarse finder search": t_coarse, "snapshot extraction": t_snap,
+            "fine estimate": t_measure - t_snap, "ID decoding": t_decode}
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=3, help="steady-state calls (best kept)")
@@ -67,11 +100,16 @@ def main(argv=None) -> None:
     t_steady = min(steady)
 
     t_fft = fft_seconds(512, jnp.float64)
+    parts = breakdown(image, args.repeats)
 
     print(f"{'call':12} {'detect s':>9} {'fft512 ms':>10} {'detect/fft':>11}")
     print(f"{'first':12} {t_first:9.3f} {t_fft * 1e3:10.3f} {t_first / t_fft:11.0f}")
     print(f"{'steady':12} {t_steady:9.3f} {t_fft * 1e3:10.3f} {t_steady / t_fft:11.0f}"
           f"   (best of {len(steady)}: {', '.join(f'{s:.2f}' for s in steady)} s)")
+    for name, t in parts.items():
+        print(f"  {name:26} {t * 1e3:9.2f} ms {t / t_fft:11.1f}")
+    rest = t_steady - parts["fine estimate"]
+    print(f"  {'detect − fine estimate':26} {rest * 1e3:9.2f} ms {rest / t_fft:11.1f}")
     truth = dict(zip(IDS, TRUTH, strict=True))
     for m in markers:
         line = f"  marker id {m.id} {m.status}: x {float(m.pose.x):.4f}, y {float(m.pose.y):.4f}"

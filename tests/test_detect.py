@@ -6,7 +6,10 @@ from skimage import filters
 from skimage.io import imread
 
 from hpjax import Camera, HPCode, Pose, detect, relative_pose, render
+from hpjax.estimate import _detect
+from hpjax.estimate._decode import sample_bilinear
 from hpjax.estimate._detect import as_gray_image
+from hpjax.estimate._finders import _fill_holes, _hull_pixels
 from hpjax.layout import finder_pattern
 
 
@@ -149,6 +152,92 @@ def test_invalid_arrays_raise_value_error(bad):
 def test_invalid_period_raises(period):
     with pytest.raises(ValueError, match="period"):
         detect(np.zeros((32, 32)), period=period)
+
+
+# -- large frames: the reduced (point-sampled) finder search ---------------------------------
+
+
+def _pasted(codes, poses, shape, crop=400, background=300.0, contrast=1500.0):
+    """Codes rendered (noise-free, σ 1.2 px, pixel size 1) on crops pasted into a flat frame."""
+    cam = Camera((crop, crop), pixel_size=1.0, psf_sigma=1.2, background=0.0, contrast=contrast)
+    img = np.full(shape, background)
+    for code, p in zip(codes, poses, strict=True):
+        ox, oy = round(float(p.x)) - crop // 2, round(float(p.y)) - crop // 2
+        local = Pose(float(p.x) - ox, float(p.y) - oy, float(p.theta))
+        img[oy : oy + crop, ox : ox + crop] += np.asarray(render(code, local, cam))
+    return img
+
+
+def _no_full_search(monkeypatch):
+    def fail(*args, **kwargs):
+        raise AssertionError("the full-resolution finder search ran")
+    monkeypatch.setattr(_detect, "find_finders", fail)
+
+
+def test_large_frame_uses_the_reduced_search(monkeypatch):
+    """16 px period (8 px modules): found on every 3rd pixel, measured as on the full image."""
+    poses = [Pose(420.3, 610.7, -1.52), Pose(1180.6, 700.2, 0.4)]
+    codes = [HPCode(33, 16.0, 5), HPCode(33, 16.0, 6)]
+    img = _pasted(codes, poses, (1200, 1500))
+    full = detect(img, period=16.0, downsample=1)
+    _no_full_search(monkeypatch)
+    fast = detect(img, period=16.0)
+    assert [m.id for m in fast] == [m.id for m in full] == [5, 6]
+    for m, f, t in zip(fast, full, poses, strict=True):
+        assert m.status == "ok" and m.n_modules == 33
+        assert abs(float(m.pose.x) - float(t.x)) < 2e-4 and abs(float(m.pose.y) - float(t.y)) < 2e-4
+        assert abs(float(m.pose.x) - float(f.pose.x)) < 1e-4
+        assert abs(m.pixel_size - f.pixel_size) < 1e-5
+
+
+def test_small_modules_fall_back_to_the_full_search(monkeypatch):
+    """6 px period (3 px modules, 1.5 samples at factor 2): the reduced search is not trusted."""
+    calls = []
+    full_search = _detect.find_finders
+    monkeypatch.setattr(_detect, "find_finders",
+                        lambda *a, **k: calls.append(1) or full_search(*a, **k))
+    img = _pasted([HPCode(33, 6.0, 9)], [Pose(400.4, 390.8, 0.7)], (800, 800), crop=300)
+    markers = detect(img, period=6.0)
+    assert [m.id for m in markers] == [9] and markers[0].ok
+    assert calls  # the full search ran
+
+
+def test_large_frame_with_nan_pixels_in_a_code():
+    """A NaN inside a snapshot of the fast path: measured on the cleaned image instead."""
+    img = _pasted([HPCode(33, 20.0, 3)], [Pose(410.2, 395.6, 0.2)], (800, 820), crop=500)
+    img[380:383, 470:472] = np.nan
+    markers = detect(img, period=20.0)
+    assert [m.id for m in markers] == [3] and markers[0].ok
+    assert abs(float(markers[0].pose.x) - 410.2) < 0.05
+
+
+def test_region_helpers_match_regionprops():
+    """_fill_holes / _hull_pixels give regionprops' image_filled, Euler number, area_convex."""
+    from skimage import measure
+    rng = np.random.default_rng(3)
+    n = 0
+    for _ in range(20):
+        blobs = filters.gaussian(rng.random((50, 50)), rng.uniform(1.0, 3.0)) > 0.5
+        for p in measure.regionprops(measure.label(blobs, connectivity=2)):
+            filled, holes = _fill_holes(p.image)
+            assert np.array_equal(filled, p.image_filled)
+            assert 1 - holes == p.euler_number
+            assert _hull_pixels(filled) == p.area_convex
+            n += 1
+    assert n > 50
+
+
+def test_sample_bilinear():
+    img = np.arange(20.0).reshape(4, 5) ** 1.5
+    x, y = np.array([0.0, 1.25, 4.0, 3.5, -0.1]), np.array([0.0, 2.5, 3.0, 0.75, 1.0])
+    v = sample_bilinear(img, x, y)
+    x0, y0 = np.floor(x[:4]).astype(int), np.floor(y[:4]).astype(int)
+    x1, y1 = np.minimum(x0 + 1, 4), np.minimum(y0 + 1, 3)
+    fx, fy = x[:4] - x0, y[:4] - y0
+    ref = (img[y0, x0] * (1 - fx) * (1 - fy) + img[y0, x1] * fx * (1 - fy)
+           + img[y1, x0] * (1 - fx) * fy + img[y1, x1] * fx * fy)
+    np.testing.assert_allclose(v[:4], ref, rtol=1e-12)
+    assert np.isnan(v[4])
 
 
 # -- real microscope images (../shared/data) ------------------------------------------------

@@ -9,34 +9,47 @@ from ..layout import HPCode, id_bit_columns
 
 def sample_bilinear(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Bilinear samples of ``image`` at (x, y) px (pixel centres at integers); NaN outside."""
+    image = np.asarray(image)
     rows, cols = image.shape
     x = np.asarray(x, float)
     y = np.asarray(y, float)
     inside = (x >= 0) & (x <= cols - 1) & (y >= 0) & (y <= rows - 1)
     xc = np.clip(x, 0, cols - 1)
     yc = np.clip(y, 0, rows - 1)
-    x0 = np.minimum(np.floor(xc).astype(int), cols - 2 if cols > 1 else 0)
-    y0 = np.minimum(np.floor(yc).astype(int), rows - 2 if rows > 1 else 0)
-    x1 = np.minimum(x0 + 1, cols - 1)
-    y1 = np.minimum(y0 + 1, rows - 1)
+    x0 = np.minimum(xc.astype(int), cols - 2 if cols > 1 else 0)  # floor: xc ≥ 0
+    y0 = np.minimum(yc.astype(int), rows - 2 if rows > 1 else 0)
     fx, fy = xc - x0, yc - y0
-    v = (image[y0, x0] * (1 - fx) * (1 - fy) + image[y0, x1] * fx * (1 - fy)
-         + image[y1, x0] * (1 - fx) * fy + image[y1, x1] * fx * fy)
+    # gather the four neighbours from the flat image (one index array, offsets 1 and cols)
+    flat = image.ravel()
+    i00 = y0 * cols + x0
+    dx = 1 if cols > 1 else 0
+    dy = cols if rows > 1 else 0
+    v00, v01 = flat[i00], flat[i00 + dx]
+    v10, v11 = flat[i00 + dy], flat[i00 + dy + dx]
+    top = v00 + fx * (v01 - v00)
+    v = top + fy * (v10 + fx * (v11 - v10) - top)
     return np.where(inside, v, np.nan)
 
 
 def module_levels(image, n_modules, x, y, theta, module_px, samples: int = 5,
-                  extent: float = 0.7) -> np.ndarray:
+                  extent: float = 0.7, rows: int | None = None) -> np.ndarray:
     """Mean image level over the central ``extent`` (fraction of the side) of every module,
-    N×N [row, col] (NaN outside)."""
+    N×N [row, col] (NaN outside); only the first ``rows`` module rows when given."""
     idx = np.arange(n_modules) - (n_modules - 1) / 2
     off = (np.arange(samples) - (samples - 1) / 2) / samples * extent  # within ±extent/2
     uu = idx[None, :, None, None] + off[None, None, None, :]
-    vv = idx[:, None, None, None] + off[None, None, :, None]
+    vv = idx[: rows, None, None, None] + off[None, None, :, None]
     uu, vv = np.broadcast_arrays(uu, vv)
     c, s = np.cos(theta), np.sin(theta)
     px = x + (c * uu - s * vv) * module_px
     py = y + (s * uu + c * vv) * module_px
+    height, width = np.shape(image)
+    c0, c1 = np.floor(px.min()) - 1, np.ceil(px.max()) + 2
+    r0, r1 = np.floor(py.min()) - 1, np.ceil(py.max()) + 2
+    if c0 >= 0 and r0 >= 0 and c1 <= width and r1 <= height:
+        # all samples inside: gather from the code's crop (cache-friendly on large images)
+        c0, c1, r0, r1 = int(c0), int(c1), int(r0), int(r1)
+        return sample_bilinear(image[r0:r1, c0:c1], px - c0, py - r0).mean(axis=(2, 3))
     return sample_bilinear(image, px, py).mean(axis=(2, 3))
 
 
@@ -79,7 +92,7 @@ def decode(image, n_modules, x, y, theta, module_px, polarity):
         return -1, 0.0, 0.0
     # the ID bits and their references are averaged over whole modules: their neighbours are
     # gaps, so the whole module holds the dot's signal (≈ 1.4× the SNR of the central 70 %)
-    levels = module_levels(image, n_modules, x, y, theta, module_px, extent=1.0)
+    levels = module_levels(image, n_modules, x, y, theta, module_px, extent=1.0, rows=3)
     if polarity == "dark":
         levels = -levels
     cols = id_bit_columns(n_modules)

@@ -13,6 +13,7 @@ from ..layout import FINDER_SIZE
 from ._decode import decode
 from ._finders import (
     CoarseCode,
+    coarse_codes_reduced,
     find_finders,
     group_triples,
     nearest_code_size,
@@ -22,6 +23,12 @@ from ._marker import Marker
 from ._phase import OK, STATUS_NAMES, EstimatorConfig, estimate
 
 SNAPSHOT_SIZES = (64, 128, 256, 512, 1024)
+REDUCTIONS = (3, 2)  # point-sampling factors of the fast finder search, tried in turn
+MIN_REDUCED_SIDE = 384  # px: smallest reduced image side worth a reduced search
+
+
+class _NonFinite(Exception):
+    """A snapshot or code region of the fast path holds NaN/inf: redo on the cleaned image."""
 
 
 def as_gray_image(image) -> np.ndarray:
@@ -37,7 +44,7 @@ def as_gray_image(image) -> np.ndarray:
         raise ValueError(
             f"image must be 2-D (rows, cols) or RGB (rows, cols, 3), got shape {arr.shape}"
         )
-    return arr.astype(np.float64)
+    return np.asarray(arr, dtype=np.float64)  # no copy for float64 input
 
 
 def snapshot_size_for(code: CoarseCode) -> int:
@@ -93,6 +100,7 @@ def detect(
     config: EstimatorConfig | None = None,
     min_layout_match: float = 0.85,
     finder_options: dict | None = None,
+    downsample: int | None = None,
 ) -> list[Marker]:
     """Find and measure every HP code in an image.
 
@@ -108,7 +116,12 @@ def detect(
     min_layout_match : fraction of modules (ID row excluded) that must read as the HP-code
         layout at the measured pose; candidates below it (e.g. plain QR codes, clutter) are
         not HP codes and are dropped.
-    finder_options : keyword options of :func:`find_finders`.
+    finder_options : keyword options of :func:`find_finders` (given: full search only).
+    downsample : point-sampling factor of a first, fast finder search (1: none). None tries
+        3 then 2 on images whose reduced side stays ≥ 384 px. A reduced search is trusted only
+        when its modules span ≥ 2.5 samples, no finder of that size is left unpaired and a code
+        is then measured "ok" (all codes of an image share the pixel period, so the others are
+        as well sampled); otherwise the full-resolution search runs.
 
     Returns
     -------
@@ -126,6 +139,29 @@ def detect(
         raise ValueError(f"snapshot must be an even size ≥ 16 px, got {snapshot!r}")
     if min(img.shape) < 16:
         return []
+    config = EstimatorConfig() if config is None else config
+    options = dict(finder_options or {})
+    args = (period, n_modules, snapshot, config, min_layout_match)
+
+    # fast path: the finder search on point samples of a large image, trusted only where the
+    # modules span enough samples and a code is then measured; else the full search below
+    if downsample is None:
+        factors = () if options else REDUCTIONS
+    else:
+        factors = () if int(downsample) <= 1 else (int(downsample),)
+    for f in factors:
+        if min(img.shape) // f < MIN_REDUCED_SIDE and downsample is None:
+            continue
+        coarse = coarse_codes_reduced(img, f, polarity=polarity, n_modules=n_modules)
+        if not coarse:
+            continue
+        try:
+            markers = _markers(img, coarse, *args, check_finite=True)
+        except _NonFinite:
+            break
+        if any(m.ok for m in markers):
+            return markers
+
     finite = np.isfinite(img)
     if not finite.all():
         if not finite.any():
@@ -134,7 +170,6 @@ def detect(
     if float(np.ptp(img)) == 0.0:
         return []
 
-    options = dict(finder_options or {})
     finders = find_finders(img, polarity=polarity, **options)
     coarse = group_triples(finders, n_modules=n_modules)
     if not coarse and "smoothing" not in options and noise_to_range(img) >= 0.02:
@@ -144,16 +179,25 @@ def detect(
             coarse = group_triples(finders, n_modules=n_modules)
             if coarse:
                 break
+    return _markers(img, coarse, *args)
 
-    config = EstimatorConfig() if config is None else config
+
+def _markers(img, coarse, period, n_modules, snapshot, config, min_layout_match,
+             check_finite=False) -> list[Marker]:
+    """Measure, decode and validate coarse codes; sorted markers.
+
+    ``check_finite`` raises ``_NonFinite`` where a snapshot or a code region holds NaN/inf.
+    """
     markers: list[Marker] = []
     inside = []
     for code in coarse:
         if _inside(img.shape, code):
             inside.append(code)
         else:
+            if check_finite and not np.isfinite(_code_region(img, code)).all():
+                raise _NonFinite
             markers.extend(_coarse_marker(img, code, period, "border", min_layout_match))
-    results = _measure(img, inside, snapshot, config)
+    results = _measure(img, inside, snapshot, config, check_finite)
     # the finder module estimate gives N only to ±2: re-derive it from the finder spacing and
     # the measured lattice period, and measure again where it changes
     redo = {}
@@ -166,8 +210,8 @@ def detect(
             module = spacing / (n_fine - FINDER_SIZE)
             redo[i] = dataclasses.replace(code, n_modules=n_fine, module=module)
     if redo:
-        for i, res in zip(redo, _measure(img, list(redo.values()), snapshot, config),
-                          strict=True):
+        for i, res in zip(redo, _measure(img, list(redo.values()), snapshot, config,
+                                         check_finite), strict=True):
             inside[i], results[i] = redo[i], res
     for code, res in zip(inside, results, strict=True):
         if res["status"] != OK:
@@ -199,7 +243,15 @@ def detect(
     return markers
 
 
-def _measure(img, codes: list[CoarseCode], snapshot, config) -> list[dict]:
+def _code_region(img, code: CoarseCode) -> np.ndarray:
+    """The image crop holding the rotated code and a module of margin (for finiteness)."""
+    half = int(math.ceil((code.n_modules / 2 + 1) * code.module * math.sqrt(2))) + 1
+    cx, cy = int(round(code.x)), int(round(code.y))
+    return img[max(cy - half, 0) : cy + half + 1, max(cx - half, 0) : cx + half + 1]
+
+
+def _measure(img, codes: list[CoarseCode], snapshot, config,
+             check_finite=False) -> list[dict]:
     """Fine estimates of coarse codes, batched per (snapshot size, N); image coordinates."""
     dtype = np.dtype(jnp.result_type(float))
     groups: dict[tuple[int, int], list[int]] = {}
@@ -214,6 +266,8 @@ def _measure(img, codes: list[CoarseCode], snapshot, config) -> list[dict]:
         nb = _pad_batch(len(members))
         batch = np.zeros((nb, size, size), dtype)
         batch[: len(members)] = np.stack(snaps)
+        if check_finite and not np.isfinite(batch).all():
+            raise _NonFinite
         pad = nb - len(members)
 
         def column(values, fill, pad=pad):

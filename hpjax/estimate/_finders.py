@@ -58,7 +58,56 @@ def _despeckle(binary: np.ndarray, size: int) -> np.ndarray:
         return morphology.remove_small_objects(binary, min_size=size + 1)
 
 
-def _finders_in(binary: np.ndarray, polarity: str, min_module: float, max_module: float):
+def _fill_holes(image: np.ndarray) -> tuple[np.ndarray, int]:
+    """A component's image with its holes filled (background not 8-connected to the outside,
+    as ``regionprops.image_filled``) and its number of 4-connected holes (Euler = 1 − holes)."""
+    padded = np.pad(~image, 1, constant_values=True)
+    outside = measure.label(padded, connectivity=2)
+    filled = image | (outside[1:-1, 1:-1] != outside[0, 0])
+    return filled, int(measure.label(padded, connectivity=1).max()) - 1
+
+
+def _hull_pixels(image: np.ndarray) -> int:
+    """Pixels whose centres lie in the convex hull of a 2-D bool image's pixels (taken by
+    the mid-points of their sides, as :func:`skimage.morphology.convex_hull_image` does)."""
+    rows = np.flatnonzero(image.any(axis=1))
+    left = image[rows].argmax(axis=1)
+    right = image.shape[1] - 1 - image[rows, ::-1].argmax(axis=1)
+    r = np.repeat(rows, 6).astype(float) + np.tile([0, -0.5, 0.5, 0, -0.5, 0.5], len(rows))
+    c = (np.repeat(np.stack([left, right], axis=1), 3, axis=1).ravel().astype(float)
+         + np.tile([-0.5, 0, 0, 0.5, 0, 0], len(rows)))
+    order = np.lexsort((r, c))
+    pts = list(zip(c[order].tolist(), r[order].tolist(), strict=True))  # by x, then y
+
+    def chain(points):  # monotone chain (Andrew): one side of the hull
+        out: list[tuple[float, float]] = []
+        for q in points:
+            while len(out) >= 2 and ((out[-1][0] - out[-2][0]) * (q[1] - out[-2][1])
+                                     - (out[-1][1] - out[-2][1]) * (q[0] - out[-2][0])) <= 0:
+                out.pop()
+            out.append(q)
+        return out
+
+    hull = np.array(chain(pts)[:-1] + chain(pts[::-1])[:-1])  # (x, y), counter-clockwise
+    if len(hull) < 3:
+        return int(image.sum())
+    # per pixel row: the hull's x-extent there, from every edge crossing that row
+    x0, y0 = hull.T
+    x1, y1 = np.roll(x0, -1), np.roll(y0, -1)
+    row = np.arange(image.shape[0])[:, None].astype(float)
+    dy = y1 - y0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (row - y0) / dy
+        x = x0 + t * (x1 - x0)
+    crossing = (dy != 0) & (t >= 0) & (t <= 1)
+    lo = np.where(crossing, x, np.inf).min(axis=1)
+    hi = np.where(crossing, x, -np.inf).max(axis=1)
+    count = np.floor(hi + 1e-9) - np.ceil(lo - 1e-9) + 1
+    return int(np.clip(np.where(np.isfinite(count), count, 0), 0, None).sum())
+
+
+def _finders_in(binary: np.ndarray, polarity: str, min_module: float, max_module: float,
+                quick: bool = False):
     labels = measure.label(binary, connectivity=2)
     areas = np.bincount(labels.ravel())
     min_area = 24 * min_module**2 * 0.5
@@ -74,15 +123,18 @@ def _finders_in(binary: np.ndarray, polarity: str, min_module: float, max_module
         h, w = r1 - r0, c1 - c0
         if not 0.5 < h / w < 2.0:
             continue
-        filled = p.area_filled
+        if quick and labels[(r0 + r1) // 2, (c0 + c1) // 2] in (0, p.label):
+            continue  # no core at the bbox centre: skip the costly hole filling
+        # (the helpers give regionprops' area_filled, euler_number, area_convex, cheaper)
+        filled_img, holes = _fill_holes(p.image)
+        filled = int(filled_img.sum())
         if filled > max_filled or filled <= p.area:  # no hole
             continue
         ring_frac = p.area / filled
-        if not 0.25 < ring_frac < 0.8 or p.euler_number != 0:
+        if not 0.25 < ring_frac < 0.8 or holes != 1:  # Euler number 0
             continue
         # a square ring: its filled region is convex
-        filled_img = p.image_filled
-        if filled / p.area_convex < 0.7:
+        if filled / _hull_pixels(filled_img) < 0.7:
             continue
         fy, fx = np.argwhere(filled_img).mean(axis=0) + (r0, c0)
         iy, ix = int(round(fy)), int(round(fx))
@@ -136,13 +188,15 @@ def find_finders(
     max_module: float = 60.0,
     smoothing: float | None = None,
     background_scales: tuple[float, ...] = (3.0, 8.0, 24.0),
+    quick: bool = False,
 ) -> list[Finder]:
     """Finder candidates of either (or the given) polarity in a 2-D float image.
 
     The image is smoothed by ``smoothing`` px (Gaussian σ; None chooses it from the image's
     noise, see :func:`auto_smoothing`), thresholded against its local mean at each of
     ``background_scales`` (px, Gaussian σ), and the ring-with-core components of each binary
-    image are kept; duplicates across scales are merged.
+    image are kept; duplicates across scales are merged. ``quick`` skips, before the costly
+    hole filling, components whose bounding-box centre is not on another component (a core).
     """
     img = np.asarray(image, dtype=np.float64)
     if smoothing is None:
@@ -157,7 +211,7 @@ def find_finders(
             binary = img > local if pol == "bright" else img < local
             if smoothing > 0:  # noisy: break thin noise bridges, fill specks
                 binary = _despeckle(morphology.opening(binary, morphology.disk(1)), 6)
-            found.extend(_finders_in(binary, pol, min_module, max_module))
+            found.extend(_finders_in(binary, pol, min_module, max_module, quick))
     # merge duplicates (same polarity, centres within one module): keep the best-scored
     found.sort(key=lambda f: f.score)
     kept: list[Finder] = []
@@ -168,6 +222,110 @@ def find_finders(
         ):
             kept.append(f)
     return kept
+
+
+def active_boxes(image: np.ndarray, tile: int = 16, contrast: float = 2.0,
+                 max_fraction: float = 0.5) -> list[tuple[slice, slice]]:
+    """Regions of interest (row, col slices) of a 2-D image: the tiles (``tile`` px square)
+    whose intensity range exceeds ``contrast`` × the 10th percentile of all tiles' ranges (the
+    noise floor of the flat areas), grown by one tile and merged into boxes. The whole image
+    when more than ``max_fraction`` of the tiles are active, or when it is smaller than 3 tiles.
+    """
+    rows, cols = image.shape
+    nr, nc = rows // tile, cols // tile
+    whole = [(slice(0, rows), slice(0, cols))]
+    if nr < 3 or nc < 3:
+        return whole
+    def tiles(reduce):  # per-tile reduction; the last tile row / column takes the remainder
+        a = reduce(image[: nr * tile].reshape(nr, tile, cols), axis=1)  # rows first: fast
+        if rows > nr * tile:
+            a[-1] = reduce(np.stack([a[-1], reduce(image[nr * tile :], axis=0)]), axis=0)
+        b = reduce(a[:, : nc * tile].reshape(nr, nc, tile), axis=2)
+        if cols > nc * tile:
+            b[:, -1] = reduce(np.stack([b[:, -1], reduce(a[:, nc * tile :], axis=1)]), axis=0)
+        return b
+
+    span = tiles(np.max) - tiles(np.min)
+    floor = np.percentile(span, 10)
+    active = morphology.dilation(span > contrast * floor, np.ones((3, 3), bool))
+    if active.mean() > max_fraction:
+        return whole
+    boxes = []
+    for p in measure.regionprops(measure.label(active, connectivity=2)):
+        r0, c0, r1, c1 = p.bbox
+        boxes.append((slice(r0 * tile, rows if r1 == nr else r1 * tile),
+                      slice(c0 * tile, cols if c1 == nc else c1 * tile)))
+    return boxes
+
+
+def find_finders_reduced(
+    image: np.ndarray,
+    factor: int,
+    *,
+    polarity: str | None = None,
+    background_scales: tuple[float, ...] = (3.0, 8.0),
+    min_module: float = 1.5,
+    boxes: list[tuple[slice, slice]] | None = None,
+) -> list[Finder]:
+    """Finder candidates searched on every ``factor``-th pixel of a 2-D image, in full-image px.
+
+    The point samples (reduced pixel (i, j) is image pixel (f·i + f//2, f·j + f//2)) are
+    searched without smoothing, only within :func:`active_boxes`, with local-mean scales
+    ``background_scales`` and the smallest module ``min_module`` in reduced px (``boxes``:
+    precomputed :func:`active_boxes` of the point samples). For clean
+    images whose modules span ≥ 2 reduced px; :func:`detect` falls back to the full search.
+    """
+    f = int(factor)
+    small = np.asarray(image)[f // 2 :: f, f // 2 :: f]
+    found: list[Finder] = []
+    for rs, cs in active_boxes(small) if boxes is None else boxes:
+        part = small[rs, cs]
+        if min(part.shape) < 16:
+            continue
+        for k in find_finders(part, polarity=polarity, min_module=min_module, smoothing=0.0,
+                              background_scales=background_scales, quick=True):
+            found.append(dataclasses.replace(
+                k, x=f * (k.x + cs.start) + f // 2, y=f * (k.y + rs.start) + f // 2,
+                module=f * k.module))
+    return found
+
+
+def coarse_codes_reduced(
+    image: np.ndarray,
+    factor: int,
+    *,
+    polarity: str | None = None,
+    n_modules: int | None = None,
+    min_module: float = 2.5,
+    background_scales: tuple[float, ...] = (3.0, 8.0),
+) -> list[CoarseCode]:
+    """Validated triples found on every ``factor``-th pixel (see :func:`find_finders_reduced`).
+
+    The local-mean scales (reduced px) are tried in turn until one gives a triple. Only a
+    search whose every triple has modules of ≥ ``min_module`` reduced px, and which leaves
+    no finder of that size unpaired (a code found at full resolution only), is trusted;
+    anything else returns ``[]`` so that the caller searches the full image.
+    """
+    f = int(factor)
+    image = np.asarray(image)
+    # regions of interest from every 2f-th pixel (tiles of 8 × 8 such samples): sample j of
+    # that grid is sample 2j of the f grid
+    boxes = [(slice(2 * r.start, 2 * r.stop), slice(2 * c.start, 2 * c.stop))
+             for r, c in active_boxes(image[f // 2 :: 2 * f, f // 2 :: 2 * f], tile=8)]
+    for scale in background_scales:
+        finders = find_finders_reduced(image, f, polarity=polarity, background_scales=(scale,),
+                                       boxes=boxes)
+        codes = group_triples(finders, n_modules=n_modules)
+        if not codes:
+            continue
+        if min(c.module for c in codes) < min_module * f:
+            return []
+        used = {id(k) for c in codes for k in c.finders}
+        module = float(np.median([c.module for c in codes]))
+        if any(id(k) not in used and abs(k.module / module - 1) < 0.3 for k in finders):
+            return []
+        return codes
+    return []
 
 
 def nearest_code_size(n_est: float) -> int:
