@@ -65,10 +65,11 @@ def breakdown(image, repeats: int) -> dict[str, float]:
 
     def coarse():  # as detect does it: the reduced searches in turn, then the full one
         for f in d.REDUCTIONS:
-            if min(image.shape) // f >= d.MIN_REDUCED_SIDE:
-                codes = d.coarse_codes_reduced(image, f)
-                if codes:
-                    return codes
+            for average in (False, True):
+                if min(image.shape) // f >= d.MIN_REDUCED_SIDE:
+                    codes = d.coarse_codes_reduced(image, f, average=average)
+                    if codes:
+                        return codes
         return d.group_triples(d.find_finders(image))
 
     codes = [c for c in coarse() if d._inside(image.shape, c)]

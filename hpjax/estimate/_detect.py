@@ -117,11 +117,12 @@ def detect(
         layout at the measured pose; candidates below it (e.g. plain QR codes, clutter) are
         not HP codes and are dropped.
     finder_options : keyword options of :func:`find_finders` (given: full search only).
-    downsample : point-sampling factor of a first, fast finder search (1: none). None tries
-        3 then 2 on images whose reduced side stays ≥ 384 px. A reduced search is trusted only
-        when its modules span ≥ 2.5 samples, no finder of that size is left unpaired and a code
-        is then measured "ok" (all codes of an image share the pixel period, so the others are
-        as well sampled); otherwise the full-resolution search runs.
+    downsample : reduction factor of a first, fast finder search (1: none), on every f-th
+        pixel, then on f×f block means (noisy images). None tries 3 then 2 where the reduced
+        side stays ≥ 384 px. A reduced search is trusted only when its modules span ≥ 2.25
+        samples, no finder of that size is left unpaired and a code is then measured "ok" (the
+        codes of one image share its pixel period, so the others are as well sampled);
+        otherwise the full-resolution search runs.
 
     Returns
     -------
@@ -149,10 +150,11 @@ def detect(
         factors = () if options else REDUCTIONS
     else:
         factors = () if int(downsample) <= 1 else (int(downsample),)
-    for f in factors:
-        if min(img.shape) // f < MIN_REDUCED_SIDE and downsample is None:
-            continue
-        coarse = coarse_codes_reduced(img, f, polarity=polarity, n_modules=n_modules)
+    tries = [(f, average) for f in factors for average in (False, True)
+             if downsample is not None or min(img.shape) // f >= MIN_REDUCED_SIDE]
+    for f, average in tries:  # point samples first (cheap), block means when noisy
+        coarse = coarse_codes_reduced(img, f, average=average, polarity=polarity,
+                                      n_modules=n_modules)
         if not coarse:
             continue
         try:

@@ -116,7 +116,9 @@ def _finders_in(binary: np.ndarray, polarity: str, min_module: float, max_module
     # and noise make tens of thousands of components
     ring_labels = np.flatnonzero((areas >= min_area) & (areas <= max_filled))
     ring_labels = ring_labels[ring_labels > 0]
-    candidates = np.where(np.isin(labels, ring_labels), labels, 0)
+    keep = np.zeros(len(areas), bool)
+    keep[ring_labels] = True
+    candidates = np.where(keep[labels], labels, 0)
     out = []
     for p in measure.regionprops(candidates):
         r0, c0, r1, c1 = p.bbox
@@ -134,8 +136,8 @@ def _finders_in(binary: np.ndarray, polarity: str, min_module: float, max_module
         if not 0.25 < ring_frac < 0.8 or holes != 1:  # Euler number 0
             continue
         # a square ring: its filled region is convex
-        if filled / _hull_pixels(filled_img) < 0.7:
-            continue
+        if filled < 0.7 * h * w and filled / _hull_pixels(filled_img) < 0.7:
+            continue  # (the hull lies in the bounding box: the first test is cheap)
         fy, fx = np.argwhere(filled_img).mean(axis=0) + (r0, c0)
         iy, ix = int(round(fy)), int(round(fx))
         if not (0 <= iy < labels.shape[0] and 0 <= ix < labels.shape[1]):
@@ -224,10 +226,25 @@ def find_finders(
     return kept
 
 
+def reduce_image(image: np.ndarray, factor: int, average: bool = False):
+    """A reduced 2-D image and the image coordinate (px) of its pixel 0.
+
+    Every ``factor``-th pixel (point samples, a view: cheap, keeps the pixel noise) or, with
+    ``average``, the means of ``factor``² blocks (one pass over the image, noise / factor).
+    Reduced pixel i lies at image pixel ``factor·i + offset``.
+    """
+    f = int(factor)
+    if not average:
+        return image[f // 2 :: f, f // 2 :: f], float(f // 2)
+    r, c = image.shape[0] // f * f, image.shape[1] // f * f
+    rows = sum(image[i:r:f, :c] for i in range(f))
+    return sum(rows[:, j::f] for j in range(f)) / f**2, (f - 1) / 2
+
+
 def active_boxes(image: np.ndarray, tile: int = 16, contrast: float = 2.0,
                  max_fraction: float = 0.5) -> list[tuple[slice, slice]]:
     """Regions of interest (row, col slices) of a 2-D image: the tiles (``tile`` px square)
-    whose intensity range exceeds ``contrast`` × the 10th percentile of all tiles' ranges (the
+    whose intensity std exceeds ``contrast`` × the 10th percentile of all tiles' std (the
     noise floor of the flat areas), grown by one tile and merged into boxes. The whole image
     when more than ``max_fraction`` of the tiles are active, or when it is smaller than 3 tiles.
     """
@@ -236,18 +253,26 @@ def active_boxes(image: np.ndarray, tile: int = 16, contrast: float = 2.0,
     whole = [(slice(0, rows), slice(0, cols))]
     if nr < 3 or nc < 3:
         return whole
-    def tiles(reduce):  # per-tile reduction; the last tile row / column takes the remainder
-        a = reduce(image[: nr * tile].reshape(nr, tile, cols), axis=1)  # rows first: fast
+
+    def tile_sums(a):  # the last tile row / column takes the remainder
+        t = a[: nr * tile].reshape(nr, tile, cols).sum(axis=1)  # rows first: fast
         if rows > nr * tile:
-            a[-1] = reduce(np.stack([a[-1], reduce(image[nr * tile :], axis=0)]), axis=0)
-        b = reduce(a[:, : nc * tile].reshape(nr, nc, tile), axis=2)
+            t[-1] += a[nr * tile :].sum(axis=0)
+        b = t[:, : nc * tile].reshape(nr, nc, tile).sum(axis=2)
         if cols > nc * tile:
-            b[:, -1] = reduce(np.stack([b[:, -1], reduce(a[:, nc * tile :], axis=1)]), axis=0)
+            b[:, -1] += t[:, nc * tile :].sum(axis=1)
         return b
 
-    span = tiles(np.max) - tiles(np.min)
-    floor = np.percentile(span, 10)
-    active = morphology.dilation(span > contrast * floor, np.ones((3, 3), bool))
+    counts = np.full(nr, float(tile))
+    counts[-1] += rows - nr * tile
+    ccounts = np.full(nc, float(tile))
+    ccounts[-1] += cols - nc * tile
+    n = counts[:, None] * ccounts[None, :]
+    a = np.asarray(image, dtype=np.float64)
+    mean = tile_sums(a) / n
+    std = np.sqrt(np.maximum(tile_sums(a * a) / n - mean**2, 0.0))
+    floor = np.percentile(std, 10)
+    active = morphology.dilation(std > contrast * floor, np.ones((3, 3), bool))
     if active.mean() > max_fraction:
         return whole
     boxes = []
@@ -259,33 +284,31 @@ def active_boxes(image: np.ndarray, tile: int = 16, contrast: float = 2.0,
 
 
 def find_finders_reduced(
-    image: np.ndarray,
+    small: np.ndarray,
     factor: int,
+    offset: float,
+    boxes: list[tuple[slice, slice]],
     *,
     polarity: str | None = None,
-    background_scales: tuple[float, ...] = (3.0, 8.0),
+    background_scales: tuple[float, ...] = (3.0,),
     min_module: float = 1.5,
-    boxes: list[tuple[slice, slice]] | None = None,
 ) -> list[Finder]:
-    """Finder candidates searched on every ``factor``-th pixel of a 2-D image, in full-image px.
+    """Finder candidates of a reduced image (:func:`reduce_image`), in full-image px.
 
-    The point samples (reduced pixel (i, j) is image pixel (f·i + f//2, f·j + f//2)) are
-    searched without smoothing, only within :func:`active_boxes`, with local-mean scales
-    ``background_scales`` and the smallest module ``min_module`` in reduced px (``boxes``:
-    precomputed :func:`active_boxes` of the point samples). For clean
-    images whose modules span ≥ 2 reduced px; :func:`detect` falls back to the full search.
+    Searched without smoothing, only within ``boxes`` (row, col slices of ``small``), with
+    local-mean scales ``background_scales`` and the smallest module ``min_module``, both in
+    reduced px.
     """
     f = int(factor)
-    small = np.asarray(image)[f // 2 :: f, f // 2 :: f]
     found: list[Finder] = []
-    for rs, cs in active_boxes(small) if boxes is None else boxes:
+    for rs, cs in boxes:
         part = small[rs, cs]
         if min(part.shape) < 16:
             continue
         for k in find_finders(part, polarity=polarity, min_module=min_module, smoothing=0.0,
                               background_scales=background_scales, quick=True):
             found.append(dataclasses.replace(
-                k, x=f * (k.x + cs.start) + f // 2, y=f * (k.y + rs.start) + f // 2,
+                k, x=f * (k.x + cs.start) + offset, y=f * (k.y + rs.start) + offset,
                 module=f * k.module))
     return found
 
@@ -294,27 +317,32 @@ def coarse_codes_reduced(
     image: np.ndarray,
     factor: int,
     *,
+    average: bool = False,
     polarity: str | None = None,
     n_modules: int | None = None,
-    min_module: float = 2.5,
+    min_module: float = 2.25,
     background_scales: tuple[float, ...] = (3.0, 8.0),
 ) -> list[CoarseCode]:
-    """Validated triples found on every ``factor``-th pixel (see :func:`find_finders_reduced`).
+    """Validated triples found on a reduced image (:func:`reduce_image`), in full-image px.
 
-    The local-mean scales (reduced px) are tried in turn until one gives a triple. Only a
-    search whose every triple has modules of ≥ ``min_module`` reduced px, and which leaves
-    no finder of that size unpaired (a code found at full resolution only), is trusted;
-    anything else returns ``[]`` so that the caller searches the full image.
+    The search covers the :func:`active_boxes` (for point samples, from every 2f-th pixel); the
+    local-mean scales (reduced px) are tried in turn until one gives a triple. Only a search
+    whose every triple has modules of ≥ ``min_module`` reduced px (every crossing of a finder
+    ring then holds ≥ 2 samples), and which leaves no finder of that size unpaired (a code
+    found at full resolution only), is trusted; anything else returns ``[]`` so that the
+    caller searches the full image.
     """
     f = int(factor)
     image = np.asarray(image)
-    # regions of interest from every 2f-th pixel (tiles of 8 × 8 such samples): sample j of
-    # that grid is sample 2j of the f grid
-    boxes = [(slice(2 * r.start, 2 * r.stop), slice(2 * c.start, 2 * c.stop))
-             for r, c in active_boxes(image[f // 2 :: 2 * f, f // 2 :: 2 * f], tile=8)]
+    small, offset = reduce_image(image, f, average)
+    if average:
+        boxes = active_boxes(small)
+    else:  # sample j of the 2f grid is sample 2j of the f grid
+        boxes = [(slice(2 * r.start, 2 * r.stop), slice(2 * c.start, 2 * c.stop))
+                 for r, c in active_boxes(image[f // 2 :: 2 * f, f // 2 :: 2 * f], tile=8)]
     for scale in background_scales:
-        finders = find_finders_reduced(image, f, polarity=polarity, background_scales=(scale,),
-                                       boxes=boxes)
+        finders = find_finders_reduced(small, f, offset, boxes, polarity=polarity,
+                                       background_scales=(scale,))
         codes = group_triples(finders, n_modules=n_modules)
         if not codes:
             continue
