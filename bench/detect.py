@@ -10,8 +10,9 @@ the fine estimator) apart from the steady-state calls (best of ``--repeats``), a
 512×512 complex FFT (complex128: detect measures in float64 when x64 is on, as here) in the
 same run, and prints the ratios detect / FFT, with a breakdown of the steady-state call into
 the coarse finder search, snapshot extraction, the fine estimator (``hpjax.estimate``) and ID
-decoding (each timed alone, best of ``--repeats``; "detect − fine" is what lies outside the
-estimator). No thresholds.
+decoding (each timed alone, best of ``--repeats``), and the whole call with the estimator
+replaced by its cached result ("detect outside estimate": the part that does not depend on
+``hpjax.estimate``). No thresholds.
 """
 
 from __future__ import annotations
@@ -82,8 +83,17 @@ def breakdown(image, repeats: int) -> dict[str, float]:
     t_decode = best(lambda: [d.decode(image, c.n_modules, r["x"], r["y"], r["theta"],
                                       r["pixel_period"] / 2, c.polarity)
                              for c, r in zip(codes, results, strict=True)])
+    # the whole detect call with the estimator replaced by its (cached) result: everything
+    # that lies outside hpjax.estimate
+    real, cache = d.estimate, []
+    d.estimate = lambda *a, **k: cache[0] if cache else cache.append(real(*a, **k)) or cache[0]
+    try:
+        t_outside = best(lambda: hpjax.detect(image, period=PERIOD))
+    finally:
+        d.estimate = real
     return {"coarse finder search": t_coarse, "snapshot extraction": t_snap,
-            "fine estimate": t_measure - t_snap, "ID decoding": t_decode}
+            "fine estimate": t_measure - t_snap, "ID decoding": t_decode,
+            "detect outside estimate": t_outside}
 
 
 def main(argv=None) -> None:
@@ -102,15 +112,15 @@ def main(argv=None) -> None:
 
     t_fft = fft_seconds(512, jnp.float64)
     parts = breakdown(image, args.repeats)
+    t_fft = min(t_fft, fft_seconds(512, jnp.float64))  # again: shared machines are noisy
 
     print(f"{'call':12} {'detect s':>9} {'fft512 ms':>10} {'detect/fft':>11}")
     print(f"{'first':12} {t_first:9.3f} {t_fft * 1e3:10.3f} {t_first / t_fft:11.0f}")
     print(f"{'steady':12} {t_steady:9.3f} {t_fft * 1e3:10.3f} {t_steady / t_fft:11.0f}"
           f"   (best of {len(steady)}: {', '.join(f'{s:.2f}' for s in steady)} s)")
+    print(f"{'stage (alone)':27} {'ms':>8} {'/fft':>11}")
     for name, t in parts.items():
-        print(f"  {name:26} {t * 1e3:9.2f} ms {t / t_fft:11.1f}")
-    rest = t_steady - parts["fine estimate"]
-    print(f"  {'detect − fine estimate':26} {rest * 1e3:9.2f} ms {rest / t_fft:11.1f}")
+        print(f"  {name:25} {t * 1e3:8.2f} {t / t_fft:11.1f}")
     truth = dict(zip(IDS, TRUTH, strict=True))
     for m in markers:
         line = f"  marker id {m.id} {m.status}: x {float(m.pose.x):.4f}, y {float(m.pose.y):.4f}"

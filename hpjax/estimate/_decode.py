@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 
 from ..layout import HPCode, id_bit_columns
@@ -37,12 +39,12 @@ def module_levels(image, n_modules, x, y, theta, module_px, samples: int = 5,
     N×N [row, col] (NaN outside); only the first ``rows`` module rows when given."""
     idx = np.arange(n_modules) - (n_modules - 1) / 2
     off = (np.arange(samples) - (samples - 1) / 2) / samples * extent  # within ±extent/2
-    uu = idx[None, :, None, None] + off[None, None, None, :]
-    vv = idx[: rows, None, None, None] + off[None, None, :, None]
-    uu, vv = np.broadcast_arrays(uu, vv)
+    u = (idx[:, None] + off[None, :]) * module_px  # [col, sample] (px)
+    v = (idx[:rows, None] + off[None, :]) * module_px  # [row, sample]
     c, s = np.cos(theta), np.sin(theta)
-    px = x + (c * uu - s * vv) * module_px
-    py = y + (s * uu + c * vv) * module_px
+    # separable: [row, col, row sample, col sample]
+    px = (x + c * u)[None, :, None, :] - (s * v)[:, None, :, None]
+    py = (y + s * u)[None, :, None, :] + (c * v)[:, None, :, None]
     height, width = np.shape(image)
     c0, c1 = np.floor(px.min()) - 1, np.ceil(px.max()) + 2
     r0, r1 = np.floor(py.min()) - 1, np.ceil(py.max()) + 2
@@ -95,17 +97,23 @@ def decode(image, n_modules, x, y, theta, module_px, polarity):
     levels = module_levels(image, n_modules, x, y, theta, module_px, extent=1.0, rows=3)
     if polarity == "dark":
         levels = -levels
-    cols = id_bit_columns(n_modules)
-    bits, margins = [], []
-    for c in cols:
-        dots = levels[2, [c - 2, c, c + 2]]
-        gaps = np.concatenate([levels[1, c - 1 : c + 2], levels[0, [c - 1, c + 1]]])
-        dot, gap = np.nanmedian(dots), np.nanmedian(gaps)
-        half = 0.5 * (dot - gap)
-        mid = 0.5 * (dot + gap)
-        value = levels[0, c]
-        bits.append(value < mid)
-        margins.append(abs(value - mid) / half if half > 0 else 0.0)
+    cols = np.asarray(id_bit_columns(n_modules), dtype=int).reshape(-1)
+    # per bit (vectorised): its neighbouring dots in row 2 and gaps in rows 0–1
+    dots = levels[2][cols[:, None] + np.array([-2, 0, 2])]
+    gaps = np.concatenate([levels[1][cols[:, None] + np.array([-1, 0, 1])],
+                           levels[0][cols[:, None] + np.array([-1, 1])]], axis=1)
+    if np.isfinite(dots).all() and np.isfinite(gaps).all():  # median: faster than nanmedian
+        dot, gap = np.median(dots, axis=1), np.median(gaps, axis=1)
+    else:
+        with np.errstate(invalid="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN neighbours: NaN
+            dot, gap = np.nanmedian(dots, axis=1), np.nanmedian(gaps, axis=1)
+    half = 0.5 * (dot - gap)
+    mid = 0.5 * (dot + gap)
+    value = levels[0][cols]
+    bits = (value < mid).tolist()
+    with np.errstate(invalid="ignore", divide="ignore"):
+        margins = np.where(half > 0, np.abs(value - mid) / np.where(half > 0, half, 1.0), 0.0)
     marker_id = int(sum(int(b) << i for i, b in enumerate(bits)))
     confidence = float(np.clip(np.min(margins), 0, 1)) if len(cols) else 1.0
     expected = HPCode(n_modules, 1.0, marker_id).modules

@@ -56,10 +56,11 @@ def snapshot_size_for(code: CoarseCode) -> int:
     return SNAPSHOT_SIZES[-1]
 
 
-def extract_snapshot(image: np.ndarray, cx: float, cy: float, size: int):
+def extract_snapshot(image: np.ndarray, cx: float, cy: float, size: int, out=None):
     """S×S crop centred on (cx, cy), padded with the crop's mean where it leaves the image.
 
-    Returns the snapshot and its top-left offset (col, row) in image pixels.
+    Returns the snapshot (written into ``out``, an S×S array, when given) and its top-left
+    offset (col, row) in image pixels.
     """
     rows, cols = image.shape
     ox = int(round(cx)) - size // 2
@@ -67,8 +68,9 @@ def extract_snapshot(image: np.ndarray, cx: float, cy: float, size: int):
     r0, r1 = max(oy, 0), min(oy + size, rows)
     c0, c1 = max(ox, 0), min(ox + size, cols)
     part = image[r0:r1, c0:c1]
-    fill = float(np.mean(part)) if part.size else 0.0
-    snap = np.full((size, size), fill)
+    snap = np.empty((size, size)) if out is None else out
+    if part.shape != (size, size):  # leaves the image: pad with the crop's mean
+        snap[...] = float(np.mean(part)) if part.size else 0.0
     if part.size:
         snap[r0 - oy : r1 - oy, c0 - ox : c1 - ox] = part
     return snap, (ox, oy)
@@ -263,11 +265,10 @@ def _measure(img, codes: list[CoarseCode], snapshot, config,
     out: list[dict] = [{} for _ in codes]
     for (size, n), index in groups.items():
         members = [codes[i] for i in index]
-        snaps, offsets = zip(*(extract_snapshot(img, c.x, c.y, size) for c in members),
-                             strict=True)
         nb = _pad_batch(len(members))
         batch = np.zeros((nb, size, size), dtype)
-        batch[: len(members)] = np.stack(snaps)
+        offsets = [extract_snapshot(img, c.x, c.y, size, out=batch[j])[1]
+                   for j, c in enumerate(members)]
         if check_finite and not np.isfinite(batch).all():
             raise _NonFinite
         pad = nb - len(members)

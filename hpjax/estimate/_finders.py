@@ -116,6 +116,15 @@ def _finders_in(binary: np.ndarray, polarity: str, min_module: float, max_module
     # and noise make tens of thousands of components
     ring_labels = np.flatnonzero((areas >= min_area) & (areas <= max_filled))
     ring_labels = ring_labels[ring_labels > 0]
+    if quick and len(ring_labels):
+        # a ring's centroid lies on its core (another component): vectorised, before the
+        # per-region work
+        rr, cc = np.indices(labels.shape)
+        flat = labels.ravel()
+        cy = np.bincount(flat, rr.ravel(), len(areas))[ring_labels] / areas[ring_labels]
+        cx = np.bincount(flat, cc.ravel(), len(areas))[ring_labels] / areas[ring_labels]
+        inner = labels[np.rint(cy).astype(int), np.rint(cx).astype(int)]
+        ring_labels = ring_labels[(inner != 0) & (inner != ring_labels)]
     keep = np.zeros(len(areas), bool)
     keep[ring_labels] = True
     candidates = np.where(keep[labels], labels, 0)
@@ -198,7 +207,8 @@ def find_finders(
     noise, see :func:`auto_smoothing`), thresholded against its local mean at each of
     ``background_scales`` (px, Gaussian σ), and the ring-with-core components of each binary
     image are kept; duplicates across scales are merged. ``quick`` skips, before the costly
-    hole filling, components whose bounding-box centre is not on another component (a core).
+    hole filling, components whose centroid or bounding-box centre is not on another
+    component (a core).
     """
     img = np.asarray(image, dtype=np.float64)
     if smoothing is None:
@@ -382,25 +392,25 @@ def group_triples(
     for c, p, q in itertools.permutations(finders, 3):
         if id(p) > id(q) or not (c.polarity == p.polarity == q.polarity):
             continue
-        a = np.array([p.x - c.x, p.y - c.y])
-        b = np.array([q.x - c.x, q.y - c.y])
+        a = (p.x - c.x, p.y - c.y)  # plain floats: this loop runs n³ times
+        b = (q.x - c.x, q.y - c.y)
         if a[0] * b[1] - a[1] * b[0] < 0:
             a, b, p, q = b, a, q, p
-        la, lb = np.hypot(*a), np.hypot(*b)
+        la, lb = math.hypot(*a), math.hypot(*b)
         if la == 0 or lb == 0:
             continue
         side_err = abs(la - lb) / (0.5 * (la + lb))
         if side_err > side_tol:
             continue
-        cosang = float(a @ b) / (la * lb)
-        ang_err = abs(math.asin(np.clip(cosang, -1, 1)))
+        cosang = (a[0] * b[0] + a[1] * b[1]) / (la * lb)
+        ang_err = abs(math.asin(min(max(cosang, -1.0), 1.0)))
         if ang_err > angle_tol:
             continue
-        mods = np.array([c.module, p.module, q.module])
-        if np.max(np.abs(mods / mods.mean() - 1)) > module_tol:
+        mean_module = (c.module + p.module + q.module) / 3
+        if max(abs(m / mean_module - 1) for m in (c.module, p.module, q.module)) > module_tol:
             continue
         d = 0.5 * (la + lb)
-        n_est = d / mods.mean() + FINDER_SIZE
+        n_est = d / mean_module + FINDER_SIZE
         n = nearest_code_size(n_est) if n_modules is None else int(n_modules)
         if abs(n_est - n) > 1.6 + 0.06 * n:
             continue
