@@ -6,6 +6,10 @@ from . import sensor as sensor
 from . import servo as servo
 from ._pose import Pose as Pose
 from ._pose import wrap_angle as wrap_angle
+from ._sharding import device_mesh as device_mesh
+from ._sharding import estimate_sharded as estimate_sharded
+from ._sharding import set_cpu_devices as set_cpu_devices
+from ._sharding import sharded_map as sharded_map
 from .bounds import CRLB as CRLB
 from .bounds import crlb as crlb
 from .estimate import EstimatorConfig as EstimatorConfig

@@ -368,7 +368,9 @@ def _build_parser() -> _Parser:
     p.add_argument("--out", type=Path, default=Path("."), metavar="DIR",
                    help="folder for the study's files (created if missing)")
     p.add_argument("--devices", type=_integer(1), default=None, metavar="N",
-                   help="devices to use, for the studies that support it")
+                   help="shard the study over N devices (studies that support it: sizing; "
+                        "same numbers as one device); on a CPU, N CPU devices are set up "
+                        "(jax_num_cpu_devices)")
     p.set_defaults(func=_cmd_study)
     return parser
 

@@ -1,4 +1,4 @@
-"""Shared plumbing of the studies: CSV rows with a fixed float precision, and ``main``."""
+"""Shared plumbing of the studies: CSV rows with a fixed float precision, ``main``, devices."""
 
 from __future__ import annotations
 
@@ -32,3 +32,24 @@ def run_and_write(name: str, config, run: Callable, write_csv: Callable, plot: C
     for line in summary_lines(results):
         print(line)
     return paths
+
+
+def study_mesh(devices: int | None):
+    """The 1-D device mesh of ``--devices N`` (None → None: one device, no sharding).
+
+    On a CPU machine, N CPU devices are set up first (``jax_num_cpu_devices``, which works only
+    before JAX's first computation; ``ValueError`` with the reason otherwise); ``ValueError``
+    when fewer than N devices exist. Prints the devices used.
+    """
+    if devices is None:
+        return None
+    import jax
+
+    import hpjax
+
+    hpjax.set_cpu_devices(devices)
+    mesh = hpjax.device_mesh(int(devices))
+    devs = list(mesh.devices.flat)
+    print(f"sharding over {len(devs)} {devs[0].platform} device(s) "
+          f"({jax.process_count()} process(es))")
+    return mesh

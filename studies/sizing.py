@@ -46,7 +46,7 @@ import hpjax
 from hpjax._progress import Progress
 from hpjax.bounds import noise_free_image
 from hpjax.render import expose
-from studies._common import run_and_write, write_rows
+from studies._common import run_and_write, study_mesh, write_rows
 
 NAME = "sizing"
 
@@ -157,8 +157,25 @@ def poses(cfg: Config, p: int, key):
 
 
 @functools.lru_cache(maxsize=64)
-def _pipeline(cfg: Config, p: int):
-    """jit(lax.map(render → noise → estimate ×2)) for count ``p`` (one compilation per P)."""
+def _pipeline(cfg: Config, p: int, mesh=None):
+    """render → noise → estimate ×2 for count ``p``, mapped over the poses by
+    :func:`hpjax.sharded_map`: sharded over ``mesh`` (None: one device), ``cfg.batch_size``
+    images per ``lax.map`` step per device (memory bounded), one compilation per P and mesh;
+    identical numbers on any number of devices."""
+    one = _sweep_one(cfg, p)
+    mesh = hpjax.device_mesh(1 if mesh is None else mesh)
+
+    def run_all(truth, rough, keys):
+        return hpjax.sharded_map(one, (truth, rough, keys), mesh=mesh, chunk=cfg.batch_size)
+
+    return run_all
+
+
+@functools.lru_cache(maxsize=64)
+def _sweep_one(cfg: Config, p: int):
+    """One pose of the sweep at count ``p``: (truth, rough, key) → for the perfect and the
+    noisy image, ((x, y, θ), pixel period, status). The same object for every mesh, so its
+    compiled program is reused."""
     code = DotPatch(2 * p - 1, cfg.pixel_period)
     ideal, noisy = cfg.cameras(p)
 
@@ -171,15 +188,9 @@ def _pipeline(cfg: Config, p: int):
                                config=patch_estimator(code.n_modules))
             out.append((jnp.stack([e.pose.x, e.pose.y, e.pose.theta]), e.pixel_period,
                         e.status))
-        return out, img
+        return out
 
-    @jax.jit
-    def run_all(truth, rough, keys):
-        (perfect, noisy_), imgs = jax.lax.map(one, (truth, rough, keys),
-                                              batch_size=cfg.batch_size)
-        return perfect, noisy_
-
-    return run_all
+    return one
 
 
 def _angle(d):
@@ -270,9 +281,15 @@ def _std(e):
     return np.sqrt(np.mean(e**2, axis=-2))  # rms about the truth (the error's std and bias)
 
 
-def run(config: Config, progress: bool = True) -> Results:
-    """The sweep (perfect and noisy), the bound, and the ML refinement, count by count."""
+def run(config: Config, progress: bool = True, devices=None) -> Results:
+    """The sweep (perfect and noisy), the bound, and the ML refinement, count by count.
+
+    ``devices`` (an int N, a sequence of devices or a :class:`jax.sharding.Mesh`; None: one
+    device) shards each count's sweep over a 1-D mesh (:func:`hpjax.sharded_map`); the numbers
+    are identical to one device's. The CRLB and the ML refinement run on one device.
+    """
     cfg = config
+    mesh = None if devices is None else hpjax.device_mesh(devices)
     t0 = _time.perf_counter()
     key = jax.random.key(cfg.seed)
     P = len(cfg.periods)
@@ -289,7 +306,7 @@ def run(config: Config, progress: bool = True) -> Results:
             truth, rough = poses(cfg, p, kp)
             keys = jax.random.split(kn, cfg.n_poses)
             t = _time.perf_counter()
-            (pp, _, _), (pn, period_n, status_n) = _pipeline(cfg, p)(truth, rough, keys)
+            (pp, _, _), (pn, period_n, status_n) = _pipeline(cfg, p, mesh)(truth, rough, keys)
             tr = np.stack([np.asarray(truth.x), np.asarray(truth.y), np.asarray(truth.theta)],
                           axis=-1)
             for out, est in ((ep, pp), (en, pn)):
@@ -438,9 +455,12 @@ def summary_lines(results: Results) -> list[str]:
 
 def main(quick: bool = False, out: str | Path = ".", devices: int | None = None) -> list[Path]:
     """Run, write ``sizing.csv`` and ``sizing.png`` into ``out`` and print the table and the
-    wall time (``devices`` is unused)."""
+    wall time. ``devices`` N shards the sweep over N devices (on a CPU, N CPU devices are set
+    up when JAX has not started yet: :func:`studies._common.study_mesh`); same numbers."""
     cfg = Config.quick() if quick else Config()
-    return run_and_write(NAME, cfg, run, write_csv, plot, summary_lines, out)
+    mesh = study_mesh(devices)
+    return run_and_write(NAME, cfg, functools.partial(run, devices=mesh), write_csv, plot,
+                         summary_lines, out)
 
 
 if __name__ == "__main__":  # pragma: no cover
