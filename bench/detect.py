@@ -68,7 +68,7 @@ def breakdown(image, repeats: int) -> dict[str, float]:
         for f in d.REDUCTIONS:
             for average in (False, True):
                 if min(image.shape) // f >= d.MIN_REDUCED_SIDE:
-                    codes = d.coarse_codes_reduced(image, f, average=average)
+                    codes = d.coarse_codes_reduced(image, f, average=average)[0]
                     if codes:
                         return codes
         return d.group_triples(d.find_finders(image))

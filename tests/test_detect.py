@@ -190,6 +190,22 @@ def test_large_frame_uses_the_reduced_search(monkeypatch):
         assert abs(m.pixel_size - f.pixel_size) < 1e-5
 
 
+def test_noisy_large_frame_uses_block_means(monkeypatch):
+    """Read noise 300 DN on a 1500 DN contrast: the 3×3 block means still show both codes."""
+    from hpjax.estimate._finders import coarse_codes_reduced
+    poses = [Pose(420.3, 610.7, 0.3), Pose(1180.6, 700.2, -2.0)]
+    codes = [HPCode(33, 16.0, 1), HPCode(33, 16.0, 2)]
+    img = _pasted(codes, poses, (1200, 1500))
+    img += np.random.default_rng(0).normal(0.0, 300.0, img.shape)
+    found, _ = coarse_codes_reduced(img, 3, average=True)
+    assert len(found) == 2
+    _no_full_search(monkeypatch)
+    markers = detect(img, period=16.0)
+    assert [m.id for m in markers] == [1, 2] and all(m.ok for m in markers)
+    for m, t in zip(markers, poses, strict=True):
+        assert abs(float(m.pose.x) - float(t.x)) < 0.05 and abs(float(m.pose.y) - float(t.y)) < 0.05
+
+
 def test_small_modules_fall_back_to_the_full_search(monkeypatch):
     """6 px period (3 px modules, 1.5 samples at factor 2): the reduced search is not trusted."""
     calls = []

@@ -25,6 +25,7 @@ from ._phase import OK, STATUS_NAMES, EstimatorConfig, estimate
 SNAPSHOT_SIZES = (64, 128, 256, 512, 1024)
 REDUCTIONS = (3, 2)  # point-sampling factors of the fast finder search, tried in turn
 MIN_REDUCED_SIDE = 384  # px: smallest reduced image side worth a reduced search
+MIN_SAMPLES_PER_MODULE = 2.25  # reduced px per module for a trusted reduced search
 
 
 class _NonFinite(Exception):
@@ -154,9 +155,15 @@ def detect(
         factors = () if int(downsample) <= 1 else (int(downsample),)
     tries = [(f, average) for f in factors for average in (False, True)
              if downsample is not None or min(img.shape) // f >= MIN_REDUCED_SIDE]
+    max_factor = math.inf
     for f, average in tries:  # point samples first (cheap), block means when noisy
-        coarse = coarse_codes_reduced(img, f, average=average, polarity=polarity,
-                                      n_modules=n_modules)
+        if f > max_factor:
+            continue
+        coarse, small_module = coarse_codes_reduced(
+            img, f, average=average, polarity=polarity, n_modules=n_modules,
+            min_module=MIN_SAMPLES_PER_MODULE)
+        if small_module is not None:  # modules seen too small for f: skip f and coarser
+            max_factor = min(max_factor, small_module / MIN_SAMPLES_PER_MODULE, f - 1)
         if not coarse:
             continue
         try:

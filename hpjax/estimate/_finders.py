@@ -332,15 +332,16 @@ def coarse_codes_reduced(
     n_modules: int | None = None,
     min_module: float = 2.25,
     background_scales: tuple[float, ...] = (3.0, 8.0),
-) -> list[CoarseCode]:
+) -> tuple[list[CoarseCode], float | None]:
     """Validated triples found on a reduced image (:func:`reduce_image`), in full-image px.
 
     The search covers the :func:`active_boxes` (for point samples, from every 2f-th pixel); the
     local-mean scales (reduced px) are tried in turn until one gives a triple. Only a search
     whose every triple has modules of ≥ ``min_module`` reduced px (every crossing of a finder
     ring then holds ≥ 2 samples), and which leaves no finder of that size unpaired (a code
-    found at full resolution only), is trusted; anything else returns ``[]`` so that the
-    caller searches the full image.
+    found at full resolution only), is trusted; anything else returns no codes so that the
+    caller searches the full image. The second value is the module (px) of triples rejected
+    as too small (None otherwise): a hint that coarser reductions cannot work either.
     """
     f = int(factor)
     image = np.asarray(image)
@@ -356,14 +357,14 @@ def coarse_codes_reduced(
         codes = group_triples(finders, n_modules=n_modules)
         if not codes:
             continue
-        if min(c.module for c in codes) < min_module * f:
-            return []
-        used = {id(k) for c in codes for k in c.finders}
         module = float(np.median([c.module for c in codes]))
+        if min(c.module for c in codes) < min_module * f:
+            return [], module
+        used = {id(k) for c in codes for k in c.finders}
         if any(id(k) not in used and abs(k.module / module - 1) < 0.3 for k in finders):
-            return []
-        return codes
-    return []
+            return [], None
+        return codes, None
+    return [], None
 
 
 def nearest_code_size(n_est: float) -> int:
