@@ -335,7 +335,7 @@ def coarse_codes_reduced(
 ) -> tuple[list[CoarseCode], float | None]:
     """Validated triples found on a reduced image (:func:`reduce_image`), in full-image px.
 
-    The search covers the :func:`active_boxes` (for point samples, from every 2f-th pixel); the
+    The search covers the :func:`active_boxes` (for point samples, from every 3f-th pixel); the
     local-mean scales (reduced px) are tried in turn until one gives a triple. Only a search
     whose every triple has modules of ≥ ``min_module`` reduced px (every crossing of a finder
     ring then holds ≥ 2 samples), and which leaves no finder of that size unpaired (a code
@@ -348,9 +348,9 @@ def coarse_codes_reduced(
     small, offset = reduce_image(image, f, average)
     if average:
         boxes = active_boxes(small)
-    else:  # sample j of the 2f grid is sample 2j of the f grid
-        boxes = [(slice(2 * r.start, 2 * r.stop), slice(2 * c.start, 2 * c.stop))
-                 for r, c in active_boxes(image[f // 2 :: 2 * f, f // 2 :: 2 * f], tile=8)]
+    else:  # from every 3f-th pixel: its sample j is sample 3j of the f grid (tiles 18² px)
+        boxes = [(slice(3 * r.start, 3 * r.stop), slice(3 * c.start, 3 * c.stop))
+                 for r, c in active_boxes(image[f // 2 :: 3 * f, f // 2 :: 3 * f], tile=6)]
     for scale in background_scales:
         finders = find_finders_reduced(small, f, offset, boxes, polarity=polarity,
                                        background_scales=(scale,))
