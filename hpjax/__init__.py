@@ -19,6 +19,9 @@ from .estimate import detect as detect
 from .estimate import estimate as estimate
 from .estimate import refine as refine
 from .estimate import relative_pose as relative_pose
+from .estimate._refine import RefineResult as RefineResult
+from .estimate._refine import refine_batch as refine_batch
+from .layout import DotPatch as DotPatch
 from .layout import HPCode as HPCode
 from .render import Camera as Camera
 from .render import render as render

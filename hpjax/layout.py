@@ -7,6 +7,10 @@ are the modules whose row and column are both even; three 7×7 QR-style finders 
 3×3 core: 1:1:3:1:1) sit at the top-left ("corner"), top-right ("right") and bottom-left
 ("bottom") corners; the ID is carried by the row-0 dots at columns 8, 10, …, N−9 (bit b at
 column N−9−2b, a removed dot means 1). Layout of André et al., IEEE T-ASE 2022.
+
+:class:`DotPatch` is the finder-less variant: the periodic dot grid alone, P×P dots on
+N = 2P − 1 modules (any odd N ≥ 3), for studies of the periodic area's size (their Fig. 4) and
+any scene that needs no coarse detection. It renders, bounds and refines like an HP code.
 """
 
 from __future__ import annotations
@@ -237,3 +241,93 @@ class HPCode:
         from .mask import code_to_gds
 
         return code_to_gds(self, path, unit=unit, layer=layer, cell=cell)
+
+
+@functools.lru_cache(maxsize=256)
+def _dot_grid(n: int) -> np.ndarray:
+    rows, cols = np.indices((n, n))
+    grid = (rows % 2 == 0) & (cols % 2 == 0)
+    grid.setflags(write=False)
+    return grid
+
+
+@dataclasses.dataclass(frozen=True)
+class DotPatch(HPCode):
+    """A finder-less patch of P×P dots on N = 2P − 1 modules (dots at even rows and columns).
+
+    The periodic area of an HP code without its finders and ID: the layout of André et al.,
+    IEEE T-ASE 2022, Fig. 4 (pose error vs number of periods, P = 5…31), where P < 9 cannot be an
+    HP code (N ≥ 17 for the finders). Same code frame, period and module conventions as
+    :class:`HPCode` (DESIGN §2); :func:`hpjax.render`, :func:`hpjax.crlb` and
+    :func:`hpjax.refine` (``codes=``) / :func:`hpjax.refine_batch` take it. It has no finders, so
+    :func:`hpjax.detect` cannot find it: the rough pose must come from elsewhere.
+
+    Parameters
+    ----------
+    n_modules : N, modules per side, odd ≥ 3 (P = (N+1)/2 dots per side).
+    period : λ, the dot period in physical units; a module is λ/2.
+    marker_id : must be 0 (a patch carries no ID).
+    """
+
+    def __post_init__(self):
+        n = self.n_modules
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)):
+            raise ValueError(f"n_modules must be an integer, got {n!r}")
+        if int(n) < 3 or int(n) % 2 == 0:
+            raise ValueError(f"a dot patch needs an odd number of modules ≥ 3, got {n}")
+        try:
+            period = float(self.period)
+        except (TypeError, ValueError):
+            raise ValueError(f"period must be a positive number, got {self.period!r}") from None
+        if not np.isfinite(period) or period <= 0:
+            raise ValueError(f"period must be positive and finite, got {self.period!r}")
+        if isinstance(self.marker_id, bool) or self.marker_id != 0:
+            raise ValueError(f"a dot patch carries no ID (marker_id 0), got {self.marker_id!r}")
+        object.__setattr__(self, "n_modules", int(n))
+        object.__setattr__(self, "period", period)
+        object.__setattr__(self, "marker_id", 0)
+
+    @classmethod
+    def from_periods(cls, n_periods: int, period: float = 1.0) -> DotPatch:
+        """The patch of ``n_periods`` × ``n_periods`` dots (N = 2P − 1 modules)."""
+        if isinstance(n_periods, bool) or not isinstance(n_periods, (int, np.integer)):
+            raise ValueError(f"n_periods must be an integer, got {n_periods!r}")
+        if int(n_periods) < 2:
+            raise ValueError(f"a dot patch needs at least 2 periods, got {n_periods}")
+        return cls(2 * int(n_periods) - 1, period)
+
+    @property
+    def modules(self) -> np.ndarray:
+        """N×N bool grid, True at (even row, even column), indexed [row, col] (read-only)."""
+        return _dot_grid(self.n_modules)
+
+    @property
+    def id_bits(self) -> int:
+        """0: a patch carries no ID."""
+        return 0
+
+    def finder_centres(self) -> dict[str, tuple[float, float]]:
+        """{}: a patch has no finders."""
+        return {}
+
+    def id_bit_centres(self) -> np.ndarray:
+        """Empty (0, 2): a patch has no ID bits."""
+        return np.zeros((0, 2))
+
+    def periodic_mask(self) -> np.ndarray:
+        """N×N bool, all True: every module belongs to the periodic area."""
+        return np.ones((self.n_modules, self.n_modules), bool)
+
+    @classmethod
+    def from_modules(cls, bitmap, period: float = 1.0) -> DotPatch:
+        """Read a patch back from its module bitmap; ``ValueError`` unless it is a dot patch."""
+        grid = np.asarray(bitmap)
+        if grid.ndim != 2 or grid.shape[0] != grid.shape[1]:
+            raise ValueError(f"a module bitmap must be square 2-D, got shape {grid.shape}")
+        patch = cls(int(grid.shape[0]), period)
+        bad = np.argwhere(patch.modules != grid.astype(bool))
+        if bad.size:
+            r, c = bad[0]
+            raise ValueError(f"bitmap is not a dot patch: {len(bad)} module(s) differ, first at "
+                             f"row {r}, col {c}")
+        return patch

@@ -219,3 +219,104 @@ def test_from_modules_accepts_non_bool_and_modules_read_only():
     with pytest.raises(ValueError):
         code.modules[0, 0] = False  # the cached grid is shared: it must not be writable
     assert HPCode(N, marker_id=300).modules[0, 0]
+
+
+# -- DotPatch: the finder-less periodic area ---------------------------------------------------
+def test_dot_patch_grid_cell_by_cell():
+    from hpjax import DotPatch
+
+    for n in (3, 9, 11, 33):
+        p = DotPatch(n, 5.0)
+        expected = np.array([[r % 2 == 0 and c % 2 == 0 for c in range(n)] for r in range(n)])
+        assert p.modules.shape == (n, n) and p.modules.dtype == bool
+        assert (p.modules == expected).all()
+        assert p.n_periods == (n + 1) // 2 and p.modules.sum() == ((n + 1) // 2) ** 2
+        assert p.id_bits == 0 and p.marker_id == 0 and p.finder_centres() == {}
+        assert p.id_bit_centres().shape == (0, 2) and p.periodic_mask().all()
+        assert p.size == pytest.approx(n * 2.5) and p.module_size == 2.5
+    assert DotPatch.from_periods(5, 2.0) == DotPatch(9, 2.0)
+    assert DotPatch(11, 1.0).centre_phase == pytest.approx(math.pi)  # N = 4k+3: central gap
+    assert DotPatch(9, 1.0).centre_phase == 0.0
+    # a layout of its own: not equal to the HP code of the same N, hashable (a jit static)
+    assert DotPatch(33, 1.0) != HPCode(33, 1.0) and len({DotPatch(9), DotPatch(9)}) == 1
+    with pytest.raises(ValueError):
+        DotPatch(9).modules[0, 0] = False  # read-only
+    u, v = DotPatch(9, 4.0).dot_centres().T  # the code frame: centred on the central dot
+    assert np.allclose([u.mean(), v.mean()], 0.0) and np.allclose(sorted(set(u)),
+                                                                   [-8, -4, 0, 4, 8])
+
+
+@pytest.mark.parametrize("n", [8, 2, 1, 0, -3, True, 9.0, "9"])
+def test_dot_patch_bad_n(n):
+    from hpjax import DotPatch
+
+    with pytest.raises(WRONG_TYPE):
+        DotPatch(n, 1.0)
+
+
+def test_dot_patch_rejects_id_and_bad_period_and_bitmaps():
+    from hpjax import DotPatch
+
+    with pytest.raises(ValueError, match="ID"):
+        DotPatch(9, 1.0, 1)
+    with pytest.raises(ValueError, match="ID"):
+        DotPatch(9, 1.0).with_id(1)
+    for period in (0.0, -1.0, math.nan, "abc"):
+        with pytest.raises(WRONG_TYPE):
+            DotPatch(9, period)
+    with pytest.raises(ValueError):
+        DotPatch.from_periods(1)
+    p = DotPatch(9, 3.0)
+    assert DotPatch.from_modules(p.modules.astype(int), 3.0) == p
+    bad = p.modules.copy()
+    bad[4, 4] = False
+    with pytest.raises(ValueError, match="row 4, col 4"):
+        DotPatch.from_modules(bad)
+    with pytest.raises(ValueError):
+        DotPatch.from_modules(HPCode(17).modules)  # finders are not a dot patch
+    assert "<rect" in p.to_svg()  # exports like an HP code
+
+
+def test_dot_patch_renders_mass_and_centroid():
+    """Rendered through hpjax.render: the image's sum is the dots' area (PSF and pixel
+    integration conserve mass) and its centroid is the pose (the patch is centro-symmetric)."""
+    import jax.numpy as jnp
+
+    import hpjax
+
+    p = hpjax.DotPatch(9, 5.0)  # 25 dots of 2.5 × 2.5 px at pixel size 1
+    cam = hpjax.Camera((48, 48), pixel_size=1.0, psf_sigma=1.0, contrast=1.0)
+    pose = hpjax.Pose(23.37, 24.81, 0.3)
+    img = np.asarray(hpjax.render(p, pose, cam))
+    assert img.sum() == pytest.approx(25 * 2.5**2, rel=1e-9)
+    yy, xx = np.indices(img.shape)
+    assert (xx * img).sum() / img.sum() == pytest.approx(23.37, abs=1e-9)
+    assert (yy * img).sum() / img.sum() == pytest.approx(24.81, abs=1e-9)
+    assert float(jnp.max(jnp.abs(hpjax.render(p, pose, cam) - img))) == 0.0
+
+
+def test_dot_patch_crlb_matches_finite_difference_fisher():
+    """hpjax.crlb of a patch equals the bound from a finite-difference Jacobian of rendered
+    images (read noise σ: F = JᵀJ/σ², parameters x, y, θ, pixel size, background, contrast)."""
+    import dataclasses
+
+    import hpjax
+
+    p = hpjax.DotPatch(9, 5.0)
+    cam = hpjax.Camera((48, 48), pixel_size=1.0, psf_sigma=1.0, background=100.0,
+                       contrast=200.0, read_noise=20.0)
+    x, y, th = 23.6, 24.2, 0.4
+    h = 1e-4
+
+    def img(x=x, y=y, th=th, **kw):
+        return np.asarray(hpjax.render(p, hpjax.Pose(x, y, th), dataclasses.replace(cam, **kw)))
+
+    cols = [(img(x=x + h) - img(x=x - h)) / (2 * h), (img(y=y + h) - img(y=y - h)) / (2 * h),
+            (img(th=th + h) - img(th=th - h)) / (2 * h),
+            (img(pixel_size=1 + h) - img(pixel_size=1 - h)) / (2 * h),
+            np.ones(cam.shape), (img() - 100.0) / 200.0]
+    jac = np.stack([c.ravel() for c in cols], axis=1)
+    std = np.sqrt(np.diag(np.linalg.inv(jac.T @ jac / 20.0**2)))
+    bound = hpjax.crlb(p, hpjax.Pose(x, y, th), cam)
+    assert bound.names[:6] == ("x", "y", "theta", "pixel_size", "background", "contrast")
+    np.testing.assert_allclose(np.asarray(bound.std[:6]), std, rtol=1e-5)

@@ -10,7 +10,7 @@ import pytest
 import hpjax
 from hpjax.bounds import noise_free_image
 from hpjax.estimate._marker import Marker
-from hpjax.estimate._refine import _TRACES, REFINE_STATUS, _GridCode, refine
+from hpjax.estimate._refine import _TRACES, REFINE_STATUS, _GridCode, refine, refine_batch
 
 CODE = hpjax.HPCode(17, period=6.0)
 TRUE = hpjax.Pose(40.3, 39.6, 0.1)
@@ -193,6 +193,78 @@ def test_host_boundary_errors(clean_image):
         refine(clean_image, [_marker(TRUE)], CAM, max_steps=0)
     assert set(REFINE_STATUS) >= {"converged", "max-steps", "non-finite", "moved-too-far",
                                   "border"}
+
+
+# -- finder-less patches (N < 17) and the batched core ----------------------------------------
+PATCH = hpjax.DotPatch(9, 5.0)  # P = 5 dots per side: no finders, N < 17
+PTRUE = hpjax.Pose(23.6, 24.2, 0.4)
+PCAM = hpjax.Camera((48, 48), pixel_size=1.0, psf_sigma=1.0, background=100.0, contrast=200.0)
+
+
+def test_finder_less_patch_via_codes():
+    img = hpjax.render(PATCH, PTRUE, PCAM)
+    mk = _marker(PTRUE, n_modules=9, period=5.0)
+    (out,) = refine(img, [mk], PCAM, codes=[PATCH])
+    assert out.quality["refine_status"] == "converged"
+    ex, ey, eth, es = _errors(out, PTRUE)
+    assert max(abs(ex), abs(ey)) <= 1e-6 and abs(eth) <= 1e-7 and abs(es) <= 1e-7
+    assert out.quality["background"] == pytest.approx(100.0, abs=1e-4)
+    assert out.quality["contrast"] == pytest.approx(200.0, abs=1e-4)
+    before = _TRACES[0]
+    (again,) = refine(img, [mk], PCAM, codes=PATCH)  # one layout for every marker: same fit
+    assert _TRACES[0] == before and again.pose == out.pose
+    with pytest.raises(ValueError, match="17"):  # without its layout an N = 9 marker is no code
+        refine(img, [mk], PCAM)
+    with pytest.raises(ValueError, match="layout has N = 9"):
+        refine(img, [_marker(PTRUE)], PCAM, codes=[PATCH])
+    with pytest.raises(ValueError, match="2 layouts for 1"):
+        refine(img, [mk], PCAM, codes=[PATCH, PATCH])
+
+
+def test_refine_batch_noisy_std_is_the_crlb():
+    """The batched core on noisy 12-bit images: converged, errors within 4 standard errors, the
+    standard errors equal to hpjax.crlb (the same model and parameters), and jit(vmap) of the
+    one-image call gives the batched result."""
+    cam = dataclasses.replace(PCAM, read_noise=20.0, bits=12)
+    truth = hpjax.Pose(jnp.array([23.6, 24.3]), jnp.array([24.2, 23.9]), jnp.array([0.4, -1.2]))
+    imgs = hpjax.render(PATCH, truth, cam, key=jax.random.key(3))
+    start = hpjax.Pose(truth.x + 0.05, truth.y - 0.04, truth.theta + 2e-3)
+    before = _TRACES[0]
+    res = refine_batch(imgs, PATCH, start, 1.001, cam, fit_psf=False)
+    assert _TRACES[0] == before + 1
+    assert np.asarray(res.status).tolist() == [0, 0] and bool(np.all(res.ok))
+    err = np.asarray(res.pose.as_array() - truth.as_array())
+    std = np.asarray(res.std[:, :3])
+    assert np.all(np.abs(err) < 4 * std)
+    for k in range(2):  # the bound at the fitted parameters (pose, pixel size, levels)
+        at = dataclasses.replace(cam, pixel_size=res.pixel_size[k], background=res.background[k],
+                                 contrast=res.contrast[k])
+        pose_k = hpjax.Pose(res.pose.x[k], res.pose.y[k], res.pose.theta[k])
+        np.testing.assert_allclose(std[k], np.asarray(hpjax.crlb(PATCH, pose_k, at).std[:3]),
+                                   rtol=1e-3)
+    np.testing.assert_allclose(np.asarray(res.chi2), 1.0, atol=0.15)
+    assert np.all(np.asarray(res.psf_sigma) == 1.0)  # fixed
+    refine_batch(imgs + 1.0, PATCH, start, 1.001, cam, fit_psf=False)  # new data: no retrace
+    assert _TRACES[0] == before + 1
+
+    def one(img, x, y, th):
+        r = refine_batch(img, PATCH, hpjax.Pose(x, y, th), 1.001, cam, fit_psf=False)
+        return r.pose.as_array(), r.status
+
+    pose, status = jax.jit(jax.vmap(one))(imgs, start.x, start.y, start.theta)
+    np.testing.assert_allclose(pose, res.pose.as_array(), rtol=0, atol=1e-9)
+    assert np.asarray(status).tolist() == [0, 0]
+
+
+def test_refine_batch_host_errors():
+    with pytest.raises(ValueError, match="camera.shape"):
+        refine_batch(jnp.zeros((2, 40, 48)), PATCH, PTRUE, 1.0, PCAM)
+    with pytest.raises(ValueError, match="batch"):
+        refine_batch(jnp.zeros((1, 2, 48, 48)), PATCH, PTRUE, 1.0, PCAM)
+    with pytest.raises((ValueError, TypeError), match="HPCode"):
+        refine_batch(jnp.zeros((48, 48)), "patch", PTRUE, 1.0, PCAM)
+    with pytest.raises(ValueError, match="max_steps"):
+        refine_batch(jnp.zeros((48, 48)), PATCH, PTRUE, 1.0, PCAM, max_steps=0)
 
 
 @pytest.mark.slow

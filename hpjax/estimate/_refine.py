@@ -3,10 +3,16 @@
 Each marker's pose (x, y, θ) and pixel size are fitted, with the background, contrast and PSF σ
 as nuisance parameters, by Levenberg–Marquardt (optimistix) on a square crop of the image around
 the marker: residuals ``(image − model)/std`` with the model rendered by the same forward model as
-:func:`hpjax.render` (:func:`hpjax.bounds.noise_free_image`). For Gaussian noise this is the
-maximum-likelihood estimate, which reaches the Cramér–Rao bound of :func:`hpjax.crlb` (Kay,
+:func:`hpjax.render` (its kernel :func:`hpjax.render._optics.code_coverage`, evaluated only on
+the pixels the code can reach; elsewhere the model is the background). For Gaussian noise this is
+the maximum-likelihood estimate, which reaches the Cramér–Rao bound of :func:`hpjax.crlb` (Kay,
 *Fundamentals of Statistical Signal Processing, Vol. 1*, 1993, ch. 7: the MLE is asymptotically
 efficient).
+
+:func:`refine` is the host-side interface (markers from :func:`hpjax.detect`, crops, masks of
+other markers, per-marker layouts); :func:`refine_batch` is its jit/vmap-able core for a batch of
+images of one layout (:class:`hpjax.HPCode` or a finder-less :class:`hpjax.DotPatch`) from
+starting poses, for studies and scripts. Both run the same per-marker fit.
 
 Refinement needs the forward model, so — like the bound — this module imports the renderer
 (DESIGN §3: the only other place that does is :mod:`hpjax.bounds`).
@@ -16,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 from collections.abc import Sequence
 
 import equinox as eqx
@@ -23,12 +30,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
+from jaxtyping import Array, Float, Int
 
 from .._pose import Pose, wrap_angle
-from ..bounds import chunk_size, noise_free_image, pixel_variance
+from ..bounds import chunk_size, pixel_variance
 from ..layout import HPCode
 from ..render._camera import Camera
-from ..render._optics import window_half_width
+from ..render._optics import TAIL_SIGMAS, code_coverage, window_half_width
 from ._marker import STATUS_OK, Marker
 
 REFINE_STATUS = ("converged", "max-steps", "non-finite", "moved-too-far", "border", "failed",
@@ -58,7 +66,10 @@ class _GridCode(HPCode):
     """
 
     def __init__(self, n_modules: int, period: float, grid):
-        super().__init__(n_modules, period, 0)
+        # no HPCode validation: any layout (finder-less patches, N < 17) has a grid
+        object.__setattr__(self, "n_modules", int(n_modules))
+        object.__setattr__(self, "period", float(period))
+        object.__setattr__(self, "marker_id", 0)
         object.__setattr__(self, "_grid_array", grid)
 
     @property
@@ -79,6 +90,8 @@ class _Config(eqx.Module):
     max_steps: int = eqx.field(static=True)
     rtol: float = eqx.field(static=True)
     atol: float = eqx.field(static=True)
+    n_near: int = eqx.field(static=True)
+    std: bool = eqx.field(static=True, default=True)
 
 
 def _unpack(p, start, cfg: _Config):
@@ -107,16 +120,47 @@ def _corners(x, y, th, s, half):
     return jnp.stack([x + (c * u - sn * v) / s, y + (sn * u + c * v) / s], axis=-1)
 
 
-def _fit_one(image, offset, pose0, s0, sign, grid, mask, camera: Camera, cfg: _Config):
-    """LM fit of one marker on its crop; returns parameters, steps, status, χ²_red, stds."""
+def _near_count(size: float, pixel_size_min: float, sigma: float, shape) -> int:
+    """Static number of pixels the model is rendered on: every pixel centre within
+    6.5σ + 0.75 + ``MAX_MOVE`` px of the code's N·λ/2 square (``size``, physical units) at the
+    smallest pixel size, at any angle (a convex set of side L holds ≤ (L + 2)² pixel centres);
+    beyond, the renderer's coverage is < 1e-10 and the model is the background."""
+    side = size / pixel_size_min + 2 * (TAIL_SIGMAS * sigma + 0.75 + MAX_MOVE)
+    return int(min(shape[0] * shape[1], math.ceil((side + 2) ** 2)))
+
+
+def _coverage_at(code, pose, pixel_size, psf_sigma, px, py, cfg: _Config):
+    """The renderer's coverage (:func:`hpjax.render._optics.code_coverage`, the kernel of
+    :func:`hpjax.render`) at flat pixel centres ``px, py`` (px), ``cfg.chunk`` pixels at a time."""
+    n = px.shape[0]
+    ch = min(cfg.chunk, n)
+    n_chunks = -(-n // ch)
+    if n_chunks == 1:
+        return code_coverage(code, pose, pixel_size, psf_sigma, px, py, cfg.quadrature,
+                             cfg.hs[0])
+    pad = n_chunks * ch - n
+    xy = (jnp.pad(px, (0, pad)).reshape(n_chunks, ch), jnp.pad(py, (0, pad)).reshape(n_chunks, ch))
+    out = jax.lax.map(lambda a: code_coverage(code, pose, pixel_size, psf_sigma, a[0], a[1],
+                                              cfg.quadrature, cfg.hs[0]), xy)
+    return out.reshape(-1)[:n]
+
+
+def _fit_one(image, offset, pose0, s0, sign, code, mask, camera: Camera, cfg: _Config):
+    """LM fit of one marker (layout ``code``: an :class:`HPCode`, or a :class:`_GridCode` with a
+    traced grid) on its crop; returns parameters, steps, status, χ²_red, moved, stds.
+
+    The model is rendered only on the ``cfg.n_near`` crop pixels nearest the code at the start
+    pose (:func:`_near_count`); the other pixels' model is the background level.
+    """
     dtype = image.dtype
-    crop = jax.lax.dynamic_slice(image, (offset[0], offset[1]), cfg.crop)
+    rows, cols = cfg.crop
+    crop = jax.lax.dynamic_slice(image, (offset[0], offset[1]), cfg.crop).reshape(-1)
+    mask = mask.reshape(-1)
     # non-finite pixels (dead, NaN-flagged) get zero weight; fewer than half left: "non-finite"
     usable = jnp.isfinite(crop)
     crop = jnp.where(usable, crop, 0.0)
     enough = jnp.sum(mask * usable) >= 0.5 * jnp.sum(mask)
     mask = mask * usable
-    code = _GridCode(cfg.n_modules, cfg.period, grid)
     half = cfg.n_modules * cfg.period / 4  # half side (physical units)
     x0 = pose0[0] - offset[1].astype(dtype)
     y0 = pose0[1] - offset[0].astype(dtype)
@@ -124,11 +168,28 @@ def _fit_one(image, offset, pose0, s0, sign, grid, mask, camera: Camera, cfg: _C
     sig0 = jnp.asarray(camera.psf_sigma, dtype)
     radius = half / s0
     saturation = None if camera.full_well is None else camera.full_well / camera.gain
-    common = dict(quadrature=cfg.quadrature, hs=cfg.hs, chunk=cfg.chunk)
+
+    # the pixels the code can reach: the n_near nearest (Chebyshev distance in the code frame)
+    idx = jnp.arange(rows * cols)
+    if cfg.n_near < rows * cols:
+        u, v = Pose(x0, y0, th0).to_code((idx % cols).astype(dtype),
+                                         (idx // cols).astype(dtype), s0)
+        _, near = jax.lax.top_k(-jnp.maximum(jnp.abs(u), jnp.abs(v)), cfg.n_near)
+    else:
+        near = idx
+    px, py = (near % cols).astype(dtype), (near // cols).astype(dtype)
+    far = jnp.ones(rows * cols, dtype).at[near].set(0.0)
+
+    def levels(x, y, th, s, sig, b, c):
+        """Model on the near pixels, and the background level elsewhere (DN)."""
+        model = b + sign * c * _coverage_at(code, Pose(x, y, th), s, sig, px, py, cfg)
+        if saturation is not None:
+            return jnp.minimum(model, saturation), jnp.minimum(b, saturation)
+        return model, b
 
     # start of background and contrast: linear least squares on the start coverage
-    cov0 = noise_free_image((code,), (Pose(x0, y0, th0),), cfg.crop, pixel_size=s0,
-                            psf_sigma=sig0, background=0.0, contrast=1.0, sign=sign, **common)
+    cov0 = jnp.zeros(rows * cols, dtype).at[near].set(
+        sign * _coverage_at(code, Pose(x0, y0, th0), s0, sig0, px, py, cfg))
     m = mask
     sm, sg, sgg = jnp.sum(m), jnp.sum(m * cov0), jnp.sum(m * cov0 * cov0)
     si, sgi = jnp.sum(m * crop), jnp.sum(m * cov0 * crop)
@@ -151,34 +212,37 @@ def _fit_one(image, offset, pose0, s0, sign, grid, mask, camera: Camera, cfg: _C
     inv_std = m / jnp.sqrt(var)
 
     start = (x0, y0, th0, s0, b0, c0, sig0, radius)
+    data = (crop[near], inv_std[near], crop, inv_std * far)
 
     def residuals(p, args):
-        crop_, w = args
+        img_near, w_near, img, w_far = args
         x, y, th, s, b, c, sig = _unpack(p, start, cfg)
-        model = noise_free_image((code,), (Pose(x, y, th),), cfg.crop, pixel_size=s,
-                                 psf_sigma=sig, background=b, contrast=c, sign=sign,
-                                 saturation=saturation, **common)
-        return (w * (crop_ - model)).reshape(-1)
+        model, bg = levels(x, y, th, s, sig, b, c)
+        return jnp.concatenate([w_near * (img_near - model), w_far * (img - bg)])
 
     n_par = 7 if cfg.fit_psf else 6
     p0 = jnp.zeros(n_par, dtype)
     solver = optx.LevenbergMarquardt(rtol=cfg.rtol, atol=cfg.atol)
-    sol = optx.least_squares(residuals, solver, p0, args=(crop, inv_std),
-                             max_steps=cfg.max_steps, throw=False)
+    sol = optx.least_squares(residuals, solver, p0, args=data, max_steps=cfg.max_steps,
+                             throw=False)
     p = sol.value
     steps = sol.stats["num_steps"]
 
-    r = residuals(p, (crop, inv_std))
     dof = jnp.maximum(jnp.sum(m > 0) - n_par, 1)
-    chi2 = jnp.sum(r * r) / dof
-    # Gauss–Newton covariance at the solution (× χ²_red when the noise is unknown)
-    _, lin = jax.linearize(lambda q: residuals(q, (crop, inv_std)), p)
-    jac = jax.vmap(lin, out_axes=1)(jnp.eye(n_par, dtype=dtype))
-    fisher = jac.T @ jac
-    d = jnp.sqrt(jnp.diagonal(fisher))
-    cov = jnp.linalg.inv(fisher / (d[:, None] * d[None, :])) / (d[:, None] * d[None, :])
-    cov = cov * jnp.where(noiseless, chi2, 1.0)
-    sd = jnp.sqrt(jnp.diagonal(cov))
+    if cfg.std:
+        r, lin = jax.linearize(lambda q: residuals(q, data), p)
+        chi2 = jnp.sum(r * r) / dof
+        # Gauss–Newton covariance at the solution (× χ²_red when the noise is unknown)
+        jac = jax.vmap(lin, out_axes=1)(jnp.eye(n_par, dtype=dtype))
+        fisher = jac.T @ jac
+        d = jnp.sqrt(jnp.diagonal(fisher))
+        cov = jnp.linalg.inv(fisher / (d[:, None] * d[None, :])) / (d[:, None] * d[None, :])
+        cov = cov * jnp.where(noiseless, chi2, 1.0)
+        sd = jnp.sqrt(jnp.diagonal(cov))
+    else:
+        r = residuals(p, data)
+        chi2 = jnp.sum(r * r) / dof
+        sd = jnp.full(n_par, jnp.nan, dtype)
 
     x, y, th, s, b, c, sig = _unpack(p, start, cfg)
     moved = jnp.max(jnp.linalg.norm(_corners(x, y, th, s, half) - _corners(x0, y0, th0, s0, half),
@@ -201,8 +265,184 @@ def _fit_one(image, offset, pose0, s0, sign, grid, mask, camera: Camera, cfg: _C
 @eqx.filter_jit
 def _fit_batch(image, offsets, poses0, s0, signs, grids, masks, camera, cfg):
     _TRACES[0] += 1
-    return jax.vmap(lambda o, p, s, sg, g, m: _fit_one(image, o, p, s, sg, g, m, camera, cfg))(
-        offsets, poses0, s0, signs, grids, masks)
+    def one(o, p, s, sg, g, m):
+        return _fit_one(image, o, p, s, sg, _GridCode(cfg.n_modules, cfg.period, g), m, camera,
+                        cfg)
+
+    return jax.vmap(one)(offsets, poses0, s0, signs, grids, masks)
+
+
+class RefineResult(eqx.Module):
+    """Result of :func:`refine_batch`, batch axes first.
+
+    Attributes
+    ----------
+    pose : refined pose (px, rad; θ wrapped to (−π, π]); the start where the fit is rejected.
+    pixel_size : refined pixel size (physical units per px).
+    background, contrast : fitted levels (DN). psf_sigma : fitted (or fixed) PSF σ (px).
+    status : int, index into :data:`REFINE_STATUS` (0 "converged", 1 "max-steps": both keep
+        the fit; 2 "non-finite", 3 "moved-too-far", 5 "failed": the start is kept).
+    steps : LM steps taken. chi2 : reduced χ² (the residual variance in DN² for a noiseless
+        camera). moved : largest corner displacement from the start (px).
+    std : Gauss–Newton standard errors of (x px, y px, θ rad, pixel size), (*batch, 4).
+    """
+
+    pose: Pose
+    pixel_size: Float[Array, "*batch"]
+    background: Float[Array, "*batch"]
+    contrast: Float[Array, "*batch"]
+    psf_sigma: Float[Array, "*batch"]
+    status: Int[Array, "*batch"]
+    steps: Int[Array, "*batch"]
+    chi2: Float[Array, "*batch"]
+    moved: Float[Array, "*batch"]
+    std: Float[Array, "*batch 4"]
+
+    @property
+    def ok(self):
+        """True where the fit is kept ("converged" or "max-steps")."""
+        return self.status <= _MAX_STEPS
+
+
+def _concrete(x) -> float | None:
+    try:
+        return float(np.asarray(x))
+    except Exception:  # a tracer
+        return None
+
+
+def _fit_dtype(dtype):
+    """float64 when x64 is on (optimistix mixes its float64 damping into a float32 problem),
+    else float32 throughout."""
+    if not jnp.issubdtype(dtype, jnp.floating) or jax.config.jax_enable_x64:
+        return jnp.result_type(float)
+    return dtype
+
+
+def _tolerances(dtype, rtol, atol) -> tuple[float, float]:
+    floor = 10 * math.sqrt(float(jnp.finfo(dtype).eps))  # 1.5e-7 (float64), 3.5e-3 (float32)
+    return max(float(rtol), floor), max(float(atol), floor)
+
+
+@eqx.filter_jit
+def _core(images, poses0, s0, masks, camera, code, cfg):
+    _TRACES[0] += 1
+    sign = jnp.asarray(1.0 if camera.polarity == "bright" else -1.0, images.dtype)
+    zero = jnp.zeros(2, jnp.int32)
+
+    def one(img, p, s, m):
+        return _fit_one(img, zero, p, s, sign, code, m, camera, cfg)
+
+    out, steps, status, chi2, moved, std = jax.vmap(one)(images, poses0, s0, masks)
+    return RefineResult(pose=Pose(out[:, 0], out[:, 1], wrap_angle(out[:, 2])),
+                        pixel_size=out[:, 3], background=out[:, 4], contrast=out[:, 5],
+                        psf_sigma=out[:, 6], status=status, steps=steps, chi2=chi2,
+                        moved=moved, std=std)
+
+
+def refine_batch(
+    images,
+    code: HPCode,
+    pose: Pose,
+    pixel_size,
+    camera: Camera,
+    *,
+    mask=None,
+    fit_psf: bool = True,
+    max_steps: int = 50,
+    rtol: float = 1e-5,
+    atol: float = 1e-5,
+    pixel_size_hint: float | None = None,
+    psf_sigma_hint: float | None = None,
+    std: bool = True,
+) -> RefineResult:
+    """Maximum-likelihood refinement of one layout in a batch of images: the core of
+    :func:`refine`, jit-compiled, usable inside ``jit``/``vmap``/``lax.map``.
+
+    Each image shows ``code`` (any :class:`hpjax.HPCode`, :class:`hpjax.DotPatch` included) with
+    ``camera.polarity``; Levenberg–Marquardt (optimistix) fits x, y (px), θ (rad), the pixel
+    size, the background and contrast (DN) and, when ``fit_psf``, the PSF σ (px) on the whole
+    image, from the start ``pose``/``pixel_size``, minimising Σ ((image − model)/std)² (the
+    Gaussian ML estimate; Kay 1993, ch. 7), exactly as :func:`refine` does on its crops: same
+    model, weights (read noise, shot noise with ``camera.gain``, +1/12 DN² when quantised),
+    parameter scaling, tolerances and status codes.
+
+    Parameters
+    ----------
+    images : (rows, cols) or (batch, rows, cols), ``camera.shape`` per image (DN).
+    code : the layout (static: a new layout compiles anew).
+    pose : start poses (px, rad), fields of shape () or (batch,).
+    pixel_size : start pixel size(s) (physical units per px), () or (batch,).
+    camera : noise model, polarity and starting PSF σ as for :func:`refine`.
+    mask : optional (rows, cols) or (batch, rows, cols) pixel weights (0 excludes a pixel).
+    fit_psf, max_steps, rtol, atol : as for :func:`refine`.
+    pixel_size_hint : the pixel size (static) the compiled model is sized for: it serves
+        pixel sizes within ±5 % of it (module window, set of rendered pixels). None: the start
+        ``pixel_size`` when it is concrete (its extremes), else ``camera.pixel_size``; when
+        neither is concrete the model sums the whole grid at every pixel (correct, much slower
+        and larger; a warning says so). A Camera built inside ``jit`` has traced fields: build
+        it outside, or give both hints.
+    psf_sigma_hint : the starting PSF σ (px, static) the model is sized for; None:
+        ``camera.psf_sigma`` when it is concrete.
+    std : compute the Gauss–Newton standard errors (one more Jacobian); else ``std`` is NaN.
+
+    Returns
+    -------
+    :class:`RefineResult` with the batch shape of ``images`` (no batch axis for one image).
+    """
+    if not isinstance(code, HPCode):
+        raise ValueError(f"refine_batch expects an HPCode layout, got {type(code).__name__}")
+    images = jnp.asarray(images)
+    single = images.ndim == 2
+    if images.ndim not in (2, 3):
+        raise ValueError(f"images must be (rows, cols) or (batch, rows, cols), got {images.shape}")
+    if tuple(images.shape[-2:]) != tuple(camera.shape):
+        raise ValueError(f"image shape {images.shape[-2:]} differs from camera.shape "
+                         f"{camera.shape}")
+    if int(max_steps) < 1:
+        raise ValueError(f"max_steps must be ≥ 1, got {max_steps}")
+    dtype = _fit_dtype(images.dtype)
+    images = images.astype(dtype)
+    if single:
+        images = images[None]
+    batch = images.shape[0]
+    poses0 = jnp.stack([jnp.broadcast_to(jnp.asarray(v, dtype), (batch,))
+                        for v in (pose.x, pose.y, pose.theta)], axis=-1)
+    s0 = jnp.broadcast_to(jnp.asarray(pixel_size, dtype), (batch,))
+    if mask is None:
+        masks = jnp.ones((batch, *camera.shape), dtype)
+    else:
+        masks = jnp.broadcast_to(jnp.asarray(mask, dtype), (batch, *camera.shape))
+    rtol, atol = _tolerances(dtype, rtol, atol)
+    rows, cols = camera.shape
+    sigma0 = _concrete(camera.psf_sigma) if psf_sigma_hint is None else float(psf_sigma_hint)
+    if pixel_size_hint is not None:
+        s_lo = s_hi = float(pixel_size_hint)
+    else:
+        s_lo = s_hi = None
+        for ref in (pixel_size, camera.pixel_size):
+            try:
+                s_lo, s_hi = float(np.min(np.asarray(ref))), float(np.max(np.asarray(ref)))
+                break
+            except Exception:  # a tracer
+                continue
+    if s_lo is None or sigma0 is None:
+        warnings.warn("refine_batch: the pixel size or camera.psf_sigma is traced, so the model "
+                      "sums the whole module grid at every pixel (slow, memory-hungry); build "
+                      "the Camera outside jit or pass pixel_size_hint= and psf_sigma_hint=",
+                      stacklevel=2)
+        hs, n_near = (None,), rows * cols
+    else:
+        sigma_cap = SIGMA_HEADROOM * sigma0 if fit_psf else sigma0
+        hs = (window_half_width(code, 1.05 * s_hi, sigma_cap),)
+        n_near = _near_count(code.size, s_lo / 1.05, sigma_cap, (rows, cols))
+    n_par = 7 if fit_psf else 6
+    cfg = _Config(n_modules=code.n_modules, period=code.period, crop=(rows, cols), hs=hs,
+                  chunk=chunk_size(n_near, camera.quadrature, hs, (n_par + 1) * batch),
+                  quadrature=camera.quadrature, fit_psf=bool(fit_psf),
+                  max_steps=int(max_steps), rtol=rtol, atol=atol, n_near=n_near, std=bool(std))
+    res = _core(images, poses0, s0, masks, camera, code, cfg)
+    return jax.tree.map(lambda a: a[0], res) if single else res
 
 
 # ------------------------------------------------------------------------------------------
@@ -214,7 +454,8 @@ def _finite_pose(mk: Marker) -> bool:
 
 
 def _footprint_mask(rows, cols, r0, c0, mk: Marker, margin_px: float) -> np.ndarray:
-    """Crop pixels (rows×cols at offset r0, c0) within ``margin_px`` of marker ``mk``'s code."""
+    """Crop pixels (rows×cols at offset r0, c0) within ``margin_px`` of marker ``mk``'s code
+    (its N·λ/2 square, whatever the layout)."""
     yy, xx = np.mgrid[r0:r0 + rows, c0:c0 + cols].astype(float)
     s = float(mk.pixel_size)
     th = float(np.asarray(mk.pose.theta))
@@ -255,6 +496,7 @@ def refine(
     rtol: float = 1e-5,
     atol: float = 1e-5,
     throw: bool = False,
+    codes: HPCode | Sequence[HPCode | None] | None = None,
 ) -> list[Marker]:
     """Maximum-likelihood refinement of markers' poses against the differentiable renderer.
 
@@ -263,8 +505,9 @@ def refine(
     contrast (DN) and — when ``fit_psf`` — the PSF σ (px) as nuisance parameters, minimising
     Σ ((image − model)/std)² over a square crop around the marker (the code's bounding size at
     its angle + a PSF margin, the same static size for every marker of a batch). The model is
-    rendered on the crop only. Pixels of other markers' codes inside the crop get zero weight;
-    so do the ID-bit modules of a marker whose ID is unknown (``id = −1``). All markers with the
+    rendered only on the crop pixels the code can reach (the background elsewhere). Pixels of
+    other markers' codes inside the crop get zero weight; so do the ID-bit modules of a marker
+    whose ID is unknown (``id = −1``). All markers with the
     same N and period (any ID or polarity) are fitted in one compiled, vmapped solve (batch
     padded to a power of two, so the compilation is reused for other images).
 
@@ -291,6 +534,11 @@ def refine(
         is allowed to terminate, without changing the result by more than 1e-9 px.
     throw : raise ``RuntimeError`` (host side, after the whole batch ran) when a fit ended
         with "max-steps", "non-finite", "failed" or "moved-too-far".
+    codes : the layout of each marker (one per marker, None for "from the marker"), or one
+        layout for all: any :class:`HPCode`, e.g. a :class:`hpjax.DotPatch` (finder-less, any
+        odd N ≥ 3). Its ``n_modules`` and ``period`` must be the marker's; its grid replaces
+        the marker's ``HPCode(n_modules, period, id)`` and no ID bits are masked. Default:
+        from the markers.
 
     Returns
     -------
@@ -312,10 +560,7 @@ def refine(
     img = jnp.asarray(image)
     if img.ndim != 2:
         raise ValueError(f"refine expects a 2-D image, got shape {img.shape}")
-    if not jnp.issubdtype(img.dtype, jnp.floating) or jax.config.jax_enable_x64:
-        # with x64 enabled, optimistix's LM mixes its float64 damping into a float32 problem:
-        # fit in float64 then (float32 throughout when x64 is off)
-        img = img.astype(jnp.result_type(float))
+    img = img.astype(_fit_dtype(img.dtype))
     if tuple(img.shape) != tuple(camera.shape):
         raise ValueError(f"image shape {img.shape} differs from camera.shape {camera.shape}")
     if int(max_steps) < 1:
@@ -324,10 +569,10 @@ def refine(
     for mk in markers:
         if not isinstance(mk, Marker):
             raise ValueError(f"refine expects Marker objects, got {type(mk).__name__}")
+    layouts = _layouts(markers, codes)
     rows, cols = img.shape
     dtype = img.dtype
-    floor = 10 * math.sqrt(float(jnp.finfo(dtype).eps))  # 1.5e-7 (float64), 3.5e-3 (float32)
-    rtol, atol = max(float(rtol), floor), max(float(atol), floor)
+    rtol, atol = _tolerances(dtype, rtol, atol)
     sigma0 = float(np.asarray(camera.psf_sigma))
     sigma_cap = SIGMA_HEADROOM * sigma0 if fit_psf else sigma0
     margin = math.ceil(3 * sigma_cap + 1.5)  # px around the code's bounding box
@@ -350,7 +595,7 @@ def refine(
 
     failures = []
     for (n_modules, period), idx in groups.items():
-        code = HPCode(n_modules, period, 0)
+        code = layouts[idx[0]]  # N and period: the same for every layout of the group
         width = 0.0
         for i in idx:
             mk = markers[i]
@@ -360,7 +605,9 @@ def refine(
         size = 4 * math.ceil((width + 2 * margin) / 4)
         crop = (min(size, rows), min(size, cols))
         s_max = 1.05 * max(float(markers[i].pixel_size) for i in idx)
+        s_min = min(float(markers[i].pixel_size) for i in idx) / 1.05
         hs = (window_half_width(code, s_max, sigma_cap),)
+        n_near = _near_count(code.size, s_min, sigma_cap, crop)
 
         fit, offsets = [], []
         for i in idx:
@@ -389,14 +636,14 @@ def refine(
             for k, other in enumerate(markers):
                 if k != i and _finite_pose(other):
                     m &= ~_footprint_mask(crop[0], crop[1], r0, c0, other, fp_margin)
-            if mk.id < 0:
+            if mk.id < 0 and not _given(codes, i):
                 m &= ~_id_mask(crop[0], crop[1], r0, c0, mk, fp_margin)
             own = _footprint_mask(crop[0], crop[1], r0, c0, mk, 0.0)
             if np.sum(m & own) < 0.5 * np.sum(own):  # another marker covers half of this one
                 out[i] = _with_status(mk, "overlap")
                 continue
             masks.append(m)
-            grids.append(HPCode(n_modules, period, max(mk.id, 0)).modules)
+            grids.append(layouts[i].modules)
             kept_fit.append(i)
             kept_offsets.append((r0, c0))
         fit, offsets = kept_fit, kept_offsets
@@ -408,9 +655,9 @@ def refine(
         n_par = 7 if fit_psf else 6
         cfg = _Config(
             n_modules=n_modules, period=period, crop=crop, hs=hs,
-            chunk=chunk_size(crop[0] * crop[1], camera.quadrature, hs, (n_par + 1) * b),
+            chunk=chunk_size(n_near, camera.quadrature, hs, (n_par + 1) * b),
             quadrature=camera.quadrature, fit_psf=bool(fit_psf),
-            max_steps=int(max_steps), rtol=rtol, atol=atol)
+            max_steps=int(max_steps), rtol=rtol, atol=atol, n_near=n_near)
         mks = [markers[fit[j]] for j in pad]
         poses0 = jnp.asarray([[float(np.asarray(v)) for v in (m.pose.x, m.pose.y, m.pose.theta)]
                               for m in mks], dtype)
@@ -439,6 +686,40 @@ def refine(
                 failures.append(f"marker {mk.id}: {name}")
     if throw and failures:
         raise RuntimeError("refine: " + "; ".join(failures))
+    return out
+
+
+def _given(codes, i: int) -> bool:
+    """Whether the caller gave marker ``i``'s layout."""
+    if codes is None:
+        return False
+    return isinstance(codes, HPCode) or codes[i] is not None
+
+
+def _layouts(markers: list[Marker], codes) -> list[HPCode | None]:
+    """Each marker's layout: ``codes`` (checked against the marker) or its HPCode(N, λ, id);
+    None for a marker that is not fitted anyway (status not "ok") and has no valid HP code."""
+    if codes is not None and not isinstance(codes, HPCode):
+        codes = list(codes)
+        if len(codes) != len(markers):
+            raise ValueError(f"codes has {len(codes)} layouts for {len(markers)} markers")
+    out = []
+    for i, mk in enumerate(markers):
+        code = codes if isinstance(codes, HPCode) or codes is None else codes[i]
+        if code is None:
+            if mk.status != STATUS_OK:
+                out.append(None)
+                continue
+            out.append(HPCode(mk.n_modules, mk.period, max(mk.id, 0)))
+            continue
+        if not isinstance(code, HPCode):
+            raise ValueError(f"codes[{i}] must be an HPCode layout, got {type(code).__name__}")
+        if code.n_modules != mk.n_modules or not math.isclose(code.period, mk.period,
+                                                              rel_tol=1e-12):
+            raise ValueError(
+                f"marker {i} (id {mk.id}): its layout has N = {code.n_modules}, period "
+                f"{code.period:g}, the marker N = {mk.n_modules}, period {mk.period:g}")
+        out.append(code)
     return out
 
 
