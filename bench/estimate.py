@@ -3,8 +3,12 @@
 ``python bench/estimate.py`` times ``hpjax.estimate`` (jit-compiled ahead of time) on a batch
 of 64 snapshots of ``HPCode(33, 8.0)`` at S = 256 and S = 512 px, in float32 and float64, and
 one 2-D complex FFT of a single S×S array (complex64 / complex128) in the same run. It prints
-snapshots per second and the ratio *time per snapshot / one FFT*, which carries over between
-machines better than the raw times. No thresholds.
+snapshots per second and the ratios *time per snapshot / one FFT* ("snap/fft", the FFT of one
+array alone, in cache) and *time per snapshot / one FFT inside a batch* ("snap/bfft": per array
+of a jit-compiled FFT of the whole (64, S, S) stack, which does not fit in cache — the FFT of a
+snapshot as it costs in the estimator's setting), and the spectral window W (bins) the
+estimator inverse-transforms around each peak. Ratios carry over between machines better than
+the raw times. No thresholds.
 
 The snapshots are rendered once (4 noise-free 512×512 poses, pixel size 1, σ_PSF = 1 px; the
 S = 256 ones are their central crops), then tiled to the batch with independent shot + read
@@ -16,9 +20,10 @@ The FFT is warmed up by one call and its figure is the best of many calls (at le
 1 s). The estimator's figure is the best of up to ``--repeats`` calls, stopping early when
 the next call would overrun ``--budget`` (seconds per configuration); its first call is timed
 too and printed ("first s"): being compiled ahead of time it compiles nothing, and it takes
-as long as the later calls (measured), so it serves as the warm-up. A batch of 64 at S = 512
-takes 30–80 s per call on two (shared) CPU cores, so those configurations get a single call,
-and ``--time-limit`` (default 170 s for the whole run) lowers the batch of a configuration,
+as long as the later calls (measured), so it serves as the warm-up. The estimator is
+wrapped in ``jax.jit`` like a user's script, so its periods are traced and the windows are
+sized beforehand (``with_band_window``). A slow configuration gets fewer calls, and
+``--time-limit`` (default 170 s for the whole run) lowers the batch of a configuration,
 to a power of two, when its predicted call would overrun its share of the limit (the table
 shows the batch used; the per-snapshot figures hardly depend on it).
 """
@@ -34,9 +39,10 @@ jax.config.update("jax_enable_x64", True)  # a script may: float64 is measured a
 
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from _timing import fft_seconds, timed  # noqa: E402
+from _timing import batched_fft_seconds, fft_seconds, timed  # noqa: E402
 
 import hpjax  # noqa: E402
+from hpjax.estimate._phase import with_band_window  # noqa: E402
 
 N_POSES = 4
 RENDER_SIZE = 512
@@ -80,7 +86,10 @@ def bench(images, truth, size: int, dtype: str, batch: int, repeats: int, budget
     args, t = make_batch(images, truth, size, batch, np.dtype(dtype), rng)
 
     start = time.perf_counter()
-    est = jax.jit(lambda s, r, p: hpjax.estimate(s, r, p, n_modules=33))
+    # inside a jit the rough periods are traced: size the spectral windows from them here, as a
+    # user's jit must (hpjax.estimate does it itself when called with concrete periods)
+    config = with_band_window(hpjax.EstimatorConfig(), size, float(np.min(np.asarray(args[2]))))
+    est = jax.jit(lambda s, r, p: hpjax.estimate(s, r, p, n_modules=33, config=config))
     est = est.lower(*args).compile()
     compile_s = time.perf_counter() - start
 
@@ -99,8 +108,10 @@ def bench(images, truth, size: int, dtype: str, batch: int, repeats: int, budget
     err = np.hypot(np.asarray(out.pose.x) - t[:, 0], np.asarray(out.pose.y) - t[:, 1])
 
     t_fft = fft_seconds(size, dtype)
+    t_bfft = batched_fft_seconds(size, batch, dtype)
     return dict(size=size, dtype=dtype, batch=batch, t=t_est, n=len(times), first=times[0],
-                compile=compile_s, fft=t_fft, ok=int((status == 0).sum()),
+                compile=compile_s, fft=t_fft, bfft=t_bfft, window=config.band_window,
+                ok=int((status == 0).sum()),
                 err=float(np.median(err[status == 0])) if (status == 0).any() else float("nan"))
 
 
@@ -135,7 +146,8 @@ def main(argv=None) -> None:
     print(f"rendered {N_POSES} {RENDER_SIZE}×{RENDER_SIZE} snapshots in "
           f"{time.perf_counter() - t:.1f} s")
     print(f"{'S':>4} {'dtype':8} {'batch s':>8} {'snaps/s':>8} {'fft ms':>8} {'snap/fft':>9} "
-          f"{'first s':>7} {'compile s':>9} {'calls':>5} {'ok':>6} {'median err px':>13}")
+          f"{'snap/bfft':>9} {'W':>4} {'first s':>7} {'compile s':>9} {'calls':>5} {'ok':>6} "
+          f"{'median err px':>13}")
     configs = [(int(s), d.strip()) for s in args.sizes.split(",") for d in args.dtypes.split(",")]
     measured: dict[tuple[int, str], float] = {}  # per-snapshot seconds
     reduced = False
@@ -156,7 +168,8 @@ def main(argv=None) -> None:
         per = r["t"] / r["batch"]
         measured[(size, dtype)] = per
         print(f"{r['size']:>4} {r['dtype']:8} {r['t']:8.2f} {1 / per:8.2f} "
-              f"{r['fft'] * 1e3:8.3f} {per / r['fft']:9.0f} {r['first']:7.2f} "
+              f"{r['fft'] * 1e3:8.3f} {per / r['fft']:9.1f} {per / r['bfft']:9.2f} "
+              f"{r['window']:4d} {r['first']:7.2f} "
               f"{r['compile']:9.1f} {r['n']:>5} {r['ok']:>3}/{r['batch']:<2} "
               f"{r['err']:13.1e}", flush=True)
     if reduced:

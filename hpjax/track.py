@@ -43,7 +43,7 @@ from ._pose import Pose, wrap_angle
 from .estimate._detect import SNAPSHOT_SIZES, detect
 from .estimate._marker import Marker
 from .estimate._phase import OK as _ESTIMATE_OK
-from .estimate._phase import EstimatorConfig, _estimate_batch
+from .estimate._phase import EstimatorConfig, _estimate_batch, with_band_window
 
 # per-marker status of a tracking step
 TRACK_OK = 0
@@ -418,7 +418,9 @@ class Tracker:
             n_markers=m_slots,
             n_modules=sizes[0],
             dtype=dtype.name,
-            config=EstimatorConfig() if config is None else config,
+            # the step runs inside jit: size the spectral windows from the seeding periods
+            config=with_band_window(EstimatorConfig() if config is None else config,
+                                    int(snapshot), 0.8 * min(_pixel_period(m) for m in markers)),
             max_jump=None if max_jump is None else float(max_jump),
             jump_fraction=float(jump_fraction),
             max_rotation=float(max_rotation),

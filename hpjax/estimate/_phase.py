@@ -16,6 +16,8 @@ and differentiable with respect to the snapshot pixels.
 
 from __future__ import annotations
 
+import dataclasses
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -39,6 +41,12 @@ STATUS_NAMES = {
     PERIOD_RANGE: "period-range",
 }
 
+# snapshots per vmapped chunk of a batch
+_CHUNK = 8
+# smallest spectral window (bins): at large periods the grid of S/W px must still sample the
+# snapshot's disc edge finely
+_MIN_CROP = 32
+
 # lattice components used: k = m·k_u + n·k_v
 _COMPONENTS = ((1, 0), (0, 1), (1, 1), (1, -1))
 
@@ -52,7 +60,8 @@ class EstimatorConfig(eqx.Module):
         keeps the lever arm for the angle) or "hann".
     bandwidth : σ of the Gaussian band-pass, as a fraction of the fundamental frequency |k|.
     diagonals : also use the diagonal peaks k_u ± k_v (≈ 1.2× instead of 1.4× the CRLB).
-    iterations : band-pass re-centring iterations per pass.
+    iterations : band-pass re-centring iterations per pass (each fits the planes by three
+        Gauss–Newton steps).
     passes : passes with a Hann window and fit weights masked to the periodic area (the first
         placed from the rough pose, later ones from the previous pass); they give the lattice
         frequencies (angle, period) and a centre.
@@ -65,7 +74,7 @@ class EstimatorConfig(eqx.Module):
     corner_margin : modules excluded around the 8×8 finder corners (all four, for symmetry).
     taper : width (modules) of the mask's soft edges.
     symmetric_border, symmetric_corner, symmetric_taper : the same for the symmetric passes'
-        mask (None: as above). Its edges are erf-shaped, so its pixel samples keep the mask's
+        mask (None: as above). Its edges are smooth (C³), so its pixel samples keep the mask's
         symmetry; its border (with ``blur_margin``) keeps the ID row and its mirror out.
     symmetric_side_border : border (modules) of the symmetric mask at the two sides that carry
         no ID (None: ``symmetric_border``). At 0 the mask ends at the code's edge (a negative
@@ -77,6 +86,12 @@ class EstimatorConfig(eqx.Module):
         centre by up to 1e-3 px at 5 px periods (0.3 % of a period), so not the default.
     slope_corners : corners removed in the frequency passes: "finders" (the three finders; the
         bottom-right corner is plain dots and lengthens the lever arm for θ) or "all".
+    layout : "hp" (an HP code: finders, ID row) or "patch" (a finder-less dot patch of N
+        modules: the masks are the whole N×N square, 50 % on its edge, with no corner, ID or
+        blur margin, whatever N).
+    band_window : side (bins) of the spectral window inverse-transformed around each peak
+        (None: sized from the rough period by :func:`crop_size`).
+    crop_sigmas : half-width of that window in band-pass σ, when sized from the period.
     min_peak : smallest accepted fraction of the snapshot's AC energy in the fundamental band.
     max_residual : largest accepted weighted rms phase residual of a plane fit (rad).
     """
@@ -84,7 +99,7 @@ class EstimatorConfig(eqx.Module):
     window: str = eqx.field(static=True, default="tukey")
     bandwidth: float = eqx.field(static=True, default=0.3)
     diagonals: bool = eqx.field(static=True, default=True)
-    iterations: int = eqx.field(static=True, default=2)  # ≥ 1
+    iterations: int = eqx.field(static=True, default=1)  # ≥ 1
     passes: int = eqx.field(static=True, default=2)
     symmetric_passes: int = eqx.field(static=True, default=2)
     border_margin: float = eqx.field(static=True, default=1.0)
@@ -98,17 +113,24 @@ class EstimatorConfig(eqx.Module):
     symmetric_side_border: float | None = eqx.field(static=True, default=0.0)
     symmetric_mask: str = eqx.field(static=True, default="all")
     slope_corners: str = eqx.field(static=True, default="finders")
+    layout: str = eqx.field(static=True, default="hp")
+    band_window: int | None = eqx.field(static=True, default=None)
+    crop_sigmas: float = eqx.field(static=True, default=3.5)
     min_peak: float = eqx.field(static=True, default=1e-3)
     max_residual: float = eqx.field(static=True, default=1.0)
 
     def __check_init__(self):
         for name, allowed in (("window", ("tukey", "hann")), ("symmetric_mask", ("all", "pair")),
-                              ("slope_corners", ("finders", "all"))):
+                              ("slope_corners", ("finders", "all")),
+                              ("layout", ("hp", "patch"))):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"EstimatorConfig.{name} must be one of {allowed}, got "
                                  f"{getattr(self, name)!r}")
         if self.iterations < 1:
             raise ValueError(f"EstimatorConfig.iterations must be ≥ 1, got {self.iterations}")
+        if self.band_window is not None and self.band_window < 8:
+            raise ValueError(f"EstimatorConfig.band_window must be ≥ 8 bins, got "
+                             f"{self.band_window}")
 
 
 class PhaseEstimate(eqx.Module):
@@ -145,7 +167,7 @@ def _smooth_step(t):
 
 
 def periodic_area_weight(u, v, n_modules: int, config: EstimatorConfig, symmetric=False,
-                         module_px=None):
+                         module_px=None, spread=None):
     """Soft mask (0…1) of the periodic area at code-frame points (u, v) in module units.
 
     Frequency passes (``symmetric=False``): the code square less a border (and the ID row's
@@ -158,8 +180,18 @@ def periodic_area_weight(u, v, n_modules: int, config: EstimatorConfig, symmetri
     mirror: the right and bottom finders are each other's mirror image). The sides carry no ID
     and need no border.
     For N < 33 the margins and taper shrink (down to ¼ at N = 17) so that some area is left.
+
+    ``config.layout == "patch"`` (a finder-less dot patch): the whole N×N square in both kinds
+    of pass, 50 % on its edge, with a taper of ``taper`` (``symmetric_taper``) modules.
     """
     half = n_modules / 2
+    if config.layout == "patch":
+        tw = config.taper
+        step = _smooth_step
+        if symmetric:
+            tw = tw if config.symmetric_taper is None else config.symmetric_taper
+            step = _septic_step if spread is None else _widened_step(tw, spread)
+        return step((half - jnp.abs(u)) / tw) * step((half - jnp.abs(v)) / tw)
     # small codes (N < 33) are mostly finders: shrink the margins so some area is left
     shrink = min(1.0, max(0.25, (n_modules - 17) / 16))
     taper, border, corner = config.taper, config.border_margin, config.corner_margin
@@ -172,7 +204,9 @@ def periodic_area_weight(u, v, n_modules: int, config: EstimatorConfig, symmetri
         if config.symmetric_corner is not None:
             corner = config.symmetric_corner
         side = border if config.symmetric_side_border is None else config.symmetric_side_border
-    step = _erf_step if symmetric else _smooth_step
+    step = _septic_step if symmetric else _smooth_step
+    if symmetric and spread is not None:
+        step = _widened_step(taper * shrink, spread)
     blur = 0.0 if module_px is None else config.blur_margin / module_px
     # the blur of the ID row reaches a fixed distance in pixels; the sides carry no ID
     side_blur = blur if not symmetric or config.symmetric_side_border is None else 0.0
@@ -183,6 +217,9 @@ def periodic_area_weight(u, v, n_modules: int, config: EstimatorConfig, symmetri
     if not symmetric and config.id_margin:  # the ID row (v < 0) only: slopes need no symmetry
         body = body * step((inner_v - config.id_margin + v) / tw)
     corner_edge = max(half - (FINDER_SIZE + 1) - corner * shrink - tw / 2, 1.0)
+    if symmetric and config.symmetric_mask == "all":  # four corners: 2 steps, not 4
+        au, av = jnp.abs(u), jnp.abs(v)
+        return body * (1 - step((au - corner_edge) / tw) * step((av - corner_edge) / tw))
     u_neg, u_pos = step((-u - corner_edge) / tw), step((u - corner_edge) / tw)
     v_neg, v_pos = step((-v - corner_edge) / tw), step((v - corner_edge) / tw)
     # corners: top-left = corner finder, top-right = right finder, bottom-left = bottom finder,
@@ -197,10 +234,22 @@ def periodic_area_weight(u, v, n_modules: int, config: EstimatorConfig, symmetri
     return body * (1 - corners)
 
 
-def _erf_step(t):
-    """Gaussian-smoothed step, 10–90 % over |t| < ½: smooth enough that its pixel samples keep
-    the continuous mask's symmetry (no aliasing of a sharp edge)."""
-    return 0.5 * (1 + jax.scipy.special.erf(1.81 * t))
+def _septic_step(t):
+    """C³ polynomial step, 10–90 % over |t| < ½ (that of a Gaussian-smoothed step), support
+    |t| < 1.13: smooth enough that its pixel samples keep the continuous mask's symmetry (no
+    aliasing of a sharp edge), and cheap to evaluate on a whole snapshot."""
+    x = jnp.clip(t / 2.2584 + 0.5, 0.0, 1.0)
+    x2 = x * x
+    return x2 * x2 * (35 + x * (-84 + x * (70 - 20 * x)))
+
+
+def _widened_step(taper, spread):
+    """The mask's step (of a taper of ``taper`` modules, ≈ a Gaussian-smoothed step) convolved
+    with a Gaussian of σ = ``spread`` modules, as a function of the same t (widths add in
+    quadrature)."""
+    sigma0 = taper / (1.81 * 2**0.5)
+    widen = jnp.sqrt(1 + (spread / sigma0) ** 2)
+    return lambda t: _septic_step(t / widen)
 
 
 def _disc_weight(x, y, cx, cy, radius, width):
@@ -208,88 +257,186 @@ def _disc_weight(x, y, cx, cy, radius, width):
     return _smooth_step((radius - r) / width)
 
 
-def _peak_search(power, fx, fy, k_expected, radius):
-    """Sub-bin location of the largest spectral peak within ``radius`` of ``k_expected``."""
-    s = power.shape[0]
-    d2 = (fx - k_expected[0]) ** 2 + (fy - k_expected[1]) ** 2
-    masked = jnp.where(d2 <= radius**2, power, -1.0)
-    idx = jnp.argmax(masked)
-    iy, ix = idx // s, idx % s
-    logp = jnp.log(power + jnp.finfo(power.dtype).tiny)
-
-    def offset(l_m, l_0, l_p):  # Gaussian (log-parabola) interpolation, bins
-        den = l_m - 2 * l_0 + l_p
-        return jnp.where(den < 0, jnp.clip(0.5 * (l_m - l_p) / den, -0.5, 0.5), 0.0)
-
-    ox = offset(logp[iy, (ix - 1) % s], logp[iy, ix], logp[iy, (ix + 1) % s])
-    oy = offset(logp[(iy - 1) % s, ix], logp[iy, ix], logp[(iy + 1) % s, ix])
-    step = 2 * jnp.pi / s
-    return jnp.stack([fx[iy, ix] + ox * step, fy[iy, ix] + oy * step])
+def _fft_size(n: int) -> int:
+    """Smallest 2^a·3^b ≥ n (sizes the FFT handles fastest)."""
+    best = 1 << max(0, (n - 1).bit_length())
+    p3 = 1
+    while p3 < best:
+        p2 = p3
+        while p2 < n:
+            p2 *= 2
+        best = min(best, p2)
+        p3 *= 3
+    return best
 
 
-def _plane_fit(field, k, xs, ys, weight_mask):
-    """Weighted plane fit of the demodulated phase of ``field`` around frequency ``k``.
+def crop_size(size: int, pixel_period: float, config: EstimatorConfig) -> int:
+    """Side W (bins) of the spectral windows around each peak for snapshots of ``size`` px.
 
-    Returns the refined frequency (rad/px), the phase offset γ with φ(p) = k·p + γ, the sum of
-    weights and the weighted rms residual (rad).
+    The band-passed field of a lattice component is band-limited, so only a W×W window of the
+    spectrum around its peak is inverse-transformed: W covers ±``crop_sigmas`` σ of the
+    Gaussian band-pass (σ = ``bandwidth``·S/λ bins for a period of λ px, with 10 % slack for
+    the rough period) and is a fast FFT size, at most S. The demodulated field comes out on a
+    grid of S/W px, ≈ one sample per module at the default W.
     """
-    demod = field * jnp.exp(-1j * (k[0] * xs + k[1] * ys))
-    # |z|² and a guarded angle: exact zeros of the field must not give NaN derivatives
-    w = weight_mask * (demod.real**2 + demod.imag**2)
-    sw = jnp.sum(w)
-    ref = jnp.sum(w * demod)
-    ref = ref / (jnp.abs(ref) + jnp.finfo(xs.dtype).tiny)
-    rotated = demod * jnp.conj(ref)
-    psi = jnp.angle(jnp.where(rotated == 0, 1, rotated))
+    if config.band_window is not None:
+        return int(min(config.band_window, size))
+    sigma = config.bandwidth * size / (0.9 * float(pixel_period))
+    need = max(_MIN_CROP, int(np.ceil(2 * config.crop_sigmas * sigma)) + 2)
+    return int(min(size, _fft_size(need)))
+
+
+def with_band_window(config: EstimatorConfig, size: int, pixel_period: float
+                     ) -> EstimatorConfig:
+    """``config`` with ``band_window`` set for snapshots of ``size`` px and periods down to
+    ``pixel_period`` px (unchanged if already set): for callers that run the estimator inside
+    their own ``jit``, where the rough period is traced and cannot size the windows."""
+    if config.band_window is not None:
+        return config
+    return dataclasses.replace(config, band_window=crop_size(size, pixel_period, config))
+
+
+def _peak_offset(l_m, l_0, l_p):
+    """Sub-bin offset of a peak from the log-powers of three neighbouring bins (Gaussian
+    interpolation), in bins."""
+    den = l_m - 2 * l_0 + l_p
+    return jnp.where(den < 0, jnp.clip(0.5 * (l_m - l_p) / den, -0.5, 0.5), 0.0)
+
+
+def _plane_fit(base, dk, grid, weight_mask, size, steps: int = 3):
+    """Weighted phase-plane fit on the coarse grid, by Gauss–Newton steps.
+
+    ``base`` is the band-passed field with its carrier removed, sampled at ``grid`` (px) in x and
+    y; ``dk`` (rad/px) is the current frequency less the carrier. With z = base·e^(−i dk·p)
+    rotated by the phase of its weighted sum, each step solves Σ m|z|² sin(ψ − plane)·(x, y, 1)
+    = 0 linearised (ψ = arg z, m the mask): near the solution the least-squares plane fit of
+    the phase weighted by the field power, without a per-sample arctangent. The grid is
+    separable and the weights m|z| do not depend on the plane, so every moment
+    Σ m|z| z·f(x)·g(y) is a bilinear form eyᵀ·(m|z|·base)·ex: a step costs two small matrix
+    products. Returns the frequency correction β (rad/px), the phase γ at the origin of the
+    residual plane (φ − carrier·p = (dk + β)·p + γ), the sum of weights Σ m|z|² and the
+    weighted rms phase residual (rad).
+    """
+    dtype = grid.dtype
+    power = base.real**2 + base.imag**2
+    sw = jnp.sum(weight_mask * power)
+    weighted = (weight_mask * jnp.sqrt(power)) * base  # ω·base, ω = m|z|
     # centred, scaled coordinates (float32 needs them)
-    scale = xs.shape[0]
-    xm = jnp.sum(w * xs) / sw
-    ym = jnp.sum(w * ys) / sw
-    xc, yc = (xs - xm) / scale, (ys - ym) / scale
-    a = jnp.stack(
-        [
-            jnp.stack([jnp.sum(w * xc * xc), jnp.sum(w * xc * yc), jnp.sum(w * xc)]),
-            jnp.stack([jnp.sum(w * xc * yc), jnp.sum(w * yc * yc), jnp.sum(w * yc)]),
-            jnp.stack([jnp.sum(w * xc), jnp.sum(w * yc), sw]),
-        ]
-    )
-    b = jnp.stack([jnp.sum(w * xc * psi), jnp.sum(w * yc * psi), jnp.sum(w * psi)])
-    coef = jnp.linalg.solve(a, b)
-    beta = coef[:2] / scale
-    resid = psi - (coef[0] * xc + coef[1] * yc + coef[2])
-    rms = jnp.sqrt(jnp.sum(w * resid**2) / sw)
-    k_new = k + beta
-    # φ(p) = k·p + angle(ref) + c2 + β·(p − p̄) = k_new·p + γ
-    gamma = jnp.angle(ref) + coef[2] - beta[0] * xm - beta[1] * ym
-    return k_new, gamma, sw, rms
+    centre = (size - 1) / 2
+    gc = (grid - centre) / size
+
+    def moments(k):
+        ex = jnp.exp(-1j * k[0] * grid)
+        ey = jnp.exp(-1j * k[1] * grid)
+        cols = weighted @ jnp.stack([ex, ex * gc, ex * gc * gc], axis=1)  # (W, 3): 1, x, x²
+        rows = jnp.stack([ey, ey * gc, ey * gc * gc])  # (3, W): 1, y, y²
+        return rows @ cols  # [a, b] = Σ ω z y^a x^b
+
+    def step(k, _):
+        mom = moments(k)
+        ref = mom[0, 0] / (jnp.abs(mom[0, 0]) + jnp.finfo(dtype).tiny)
+        rot = mom * jnp.conj(ref)
+        h, g = rot.real, rot.imag  # Σ m|z|² cos ψ ·…, Σ m|z|² sin ψ ·…
+        a = jnp.stack([jnp.stack([h[0, 2], h[1, 1], h[0, 1]]),
+                       jnp.stack([h[1, 1], h[2, 0], h[1, 0]]),
+                       jnp.stack([h[0, 1], h[1, 0], h[0, 0]])])
+        b = jnp.stack([g[0, 1], g[1, 0], g[0, 0]])
+        coef = jnp.linalg.solve(a, b)
+        beta = coef[:2] / size
+        # φ − carrier·p = k·p + angle(ref) + c2 + β·(p − centre) = (k + β)·p + γ
+        gamma = jnp.angle(ref) + coef[2] - (beta[0] + beta[1]) * centre
+        return k + beta, (gamma, h[0, 0])
+
+    k = dk
+    for _ in range(steps):  # unrolled: a loop costs more than its body under vmap
+        k, (gamma, coherent) = step(k, None)
+    # rms from the weighted mean cosine of the residual phase (last step), weights m|z|²
+    rms = jnp.sqrt(jnp.maximum(2 * (1 - coherent / sw), 0.0))
+    return k - dk, gamma, sw, rms
 
 
-def _estimate_one(snapshot, rough, pixel_period, sign, n_modules: int, config: EstimatorConfig):
+def _tukey_window(s: int) -> np.ndarray:
+    """Radial Tukey window: flat core, cosine taper over the outer eighth of the radius."""
+    i = np.arange(s)
+    r = np.hypot(i[None, :] - (s - 1) / 2, i[:, None] - (s - 1) / 2) / (s / 2)
+    return np.where(r < 0.875, 1.0, np.cos(np.clip((r - 0.875) / 0.125, 0, 1) * np.pi / 2) ** 2)
+
+
+def _search_size(crop: int, config: EstimatorConfig) -> int:
+    """Side (bins) of the window searched for a peak: ±0.3 k (the search radius is ¼ k, k in
+    bins ≈ (W − 2)/(2·crop_sigmas·bandwidth) for a window W sized by :func:`crop_size`)."""
+    k_bins = (crop - 2) / (2 * config.crop_sigmas * config.bandwidth)
+    return int(min(crop, 2 * np.ceil(0.3 * k_bins) + 5))
+
+
+def _estimate_one(snapshot, rough, pixel_period, sign, n_modules: int, config: EstimatorConfig,
+                  crop: int):
     dtype = snapshot.dtype
     s = snapshot.shape[0]
-    cdtype = jnp.result_type(dtype, jnp.complex64)
-    xs = jnp.broadcast_to(jnp.arange(s, dtype=dtype)[None, :], (s, s))
-    ys = jnp.broadcast_to(jnp.arange(s, dtype=dtype)[:, None], (s, s))
-    freqs = jnp.asarray(2 * np.pi * np.fft.fftfreq(s), dtype)
-    fx = jnp.broadcast_to(freqs[None, :], (s, s))
-    fy = jnp.broadcast_to(freqs[:, None], (s, s))
+    half_s = s // 2
+    two_pi = 2 * np.pi
+    # coarse grid (px) on which the demodulated fields come out of the W-point inverse FFTs
+    grid = jnp.asarray(np.arange(crop) * (s / crop), dtype)
+    q = np.round(np.fft.fftfreq(crop) * crop).astype(np.int32)  # bin offsets, iFFT order
+    xc2, yc2 = grid[None, :], grid[:, None]
+    pix = jnp.arange(s, dtype=dtype)
+    xf2, yf2 = pix[None, :], pix[:, None]
 
     if config.window == "hann":
-        hann = jnp.sin(jnp.pi * (jnp.arange(s, dtype=dtype) + 0.5) / s) ** 2
+        hann = np.sin(np.pi * (np.arange(s) + 0.5) / s) ** 2
         window = hann[:, None] * hann[None, :]
-    else:  # radial Tukey: flat core, cosine taper over the outer eighth of the radius
-        r = jnp.sqrt((xs - (s - 1) / 2) ** 2 + (ys - (s - 1) / 2) ** 2) / (s / 2)
-        window = jnp.where(r < 0.875, 1.0, jnp.cos(jnp.clip((r - 0.875) / 0.125, 0, 1)
-                                                    * jnp.pi / 2) ** 2).astype(dtype)
+    else:
+        window = _tukey_window(s)
     centred = snapshot - jnp.mean(snapshot)
-    spectrum = jnp.fft.fft2((centred * window).astype(cdtype))
-    power = jnp.abs(spectrum) ** 2
+    apodised = centred * jnp.asarray(window, dtype)
+    spectrum = jnp.fft.rfft2(apodised)
+    total_power = s * s * jnp.sum(apodised**2)  # Parseval: Σ|FFT|² over the full plane
+
+    def crop_at(spec, k, q=q):
+        """W×W window of the full spectrum (Hermitian: from the rfft half) at the bins nearest
+        ``k`` (rad/px), in iFFT order (bin offsets ``q``), and its centre bin's frequency
+        (rad/px)."""
+        k0 = jnp.round(k * (s / two_pi)).astype(jnp.int32)
+        kx = ((k0[0] + q) % s)[None, :]
+        ky = ((k0[1] + q) % s)[:, None]
+        direct = kx <= half_s
+        vals = spec[jnp.where(direct, ky, (s - ky) % s), jnp.where(direct, kx, (s - kx) % s)]
+        return jnp.where(direct, vals, jnp.conj(vals)), k0.astype(dtype) * (two_pi / s)
+
+    q_freq = jnp.asarray(q * (two_pi / s), dtype)  # rad/px
+
+    def crop_freqs(carrier):
+        return carrier[0] + q_freq, carrier[1] + q_freq
+
+    search = _search_size(crop, config)
+    q_search = np.arange(search) - search // 2  # bin offsets, centred
+
+    def peak_search(k_expected, radius):
+        """Sub-bin location of the largest spectral peak within ``radius`` of ``k_expected``."""
+        vals, carrier = crop_at(spectrum, k_expected, q_search)
+        power = vals.real**2 + vals.imag**2
+        fx = carrier[0] + jnp.asarray(q_search * (two_pi / s), dtype)
+        fy = carrier[1] + jnp.asarray(q_search * (two_pi / s), dtype)
+        d2 = (fx[None, :] - k_expected[0]) ** 2 + (fy[:, None] - k_expected[1]) ** 2
+        idx = jnp.argmax(jnp.where(d2 <= radius**2, power, -1.0))
+        iy, ix = idx // search, idx % search
+        # log-powers of the peak bin and its four neighbours (clipped at the window's edge)
+        lo, hi = jnp.maximum, jnp.minimum
+
+        def logp(r, c):
+            return jnp.log(power[hi(lo(r, 0), search - 1), hi(lo(c, 0), search - 1)]
+                           + jnp.finfo(dtype).tiny)
+
+        l0 = logp(iy, ix)
+        ox = _peak_offset(logp(iy, ix - 1), l0, logp(iy, ix + 1))
+        oy = _peak_offset(logp(iy - 1, ix), l0, logp(iy + 1, ix))
+        return jnp.stack([fx[ix] + ox * (two_pi / s), fy[iy] + oy * (two_pi / s)])
 
     # fundamental peaks near the rough lattice
-    k0 = 2 * jnp.pi / pixel_period
+    k0 = two_pi / pixel_period
     c0, s0 = jnp.cos(rough.theta), jnp.sin(rough.theta)
-    ku = _peak_search(power, fx, fy, k0 * jnp.stack([c0, s0]), 0.25 * k0)
-    kv = _peak_search(power, fx, fy, k0 * jnp.stack([-s0, c0]), 0.25 * k0)
+    ku = peak_search(k0 * jnp.stack([c0, s0]), 0.25 * k0)
+    kv = peak_search(k0 * jnp.stack([-s0, c0]), 0.25 * k0)
     comps = _COMPONENTS if config.diagonals else _COMPONENTS[:2]
     coeff = jnp.asarray(comps, dtype)  # (P, 2): k_i = m k_u + n k_v
     ks = coeff @ jnp.stack([ku, kv])  # (P, 2)
@@ -301,23 +448,32 @@ def _estimate_one(snapshot, rough, pixel_period, sign, n_modules: int, config: E
     phase_pol = origin_phase + jnp.where(sign > 0, 0.0, jnp.pi).astype(dtype)
     disc_radius = s / 2 - 3.0
 
-    def fit_all(spec, ks, weight_mask):
-        """Band-pass around every component at once, and fit each phase plane."""
-        g = jnp.exp(-((fx[None] - ks[:, 0, None, None]) ** 2
-                      + (fy[None] - ks[:, 1, None, None]) ** 2) / (2 * sigma_f**2))
-        fields = jnp.fft.ifft2(spec[None] * g)
-        return jax.vmap(_plane_fit, in_axes=(0, 0, None, None, None))(
-            fields, ks, xs, ys, weight_mask
-        )
+    def bandpass(spec, k):
+        """Gaussian band-pass at ``k``: the cropped spectrum times the filter, the carrier,
+        and the power in the band Σ|F|²·g."""
+        vals, carrier = crop_at(spec, k)
+        fx, fy = crop_freqs(carrier)
+        gx = jnp.exp(-((fx - k[0]) ** 2) / (2 * sigma_f**2))
+        gy = jnp.exp(-((fy - k[1]) ** 2) / (2 * sigma_f**2))
+        filtered = vals * gy[:, None] * gx[None, :]
+        return filtered, carrier, jnp.sum((filtered * jnp.conj(vals)).real)
 
-    def mask_for(cx, cy, theta, period, symmetric=False):
+    def fit_all(spec, ks, weight_mask):
+        """Band-pass around every component at once, and fit each phase plane: refined
+        frequencies (rad/px), phases at the origin, weights, rms residuals, band powers."""
+        filtered, carriers, band = jax.vmap(lambda k: bandpass(spec, k))(ks)
+        bases = jnp.fft.ifft2(filtered)
+        beta, gamma, sw, rms = jax.vmap(_plane_fit, in_axes=(0, 0, None, None, None))(
+            bases, ks - carriers, grid, weight_mask, s)
+        return ks + beta, gamma, sw, rms, band
+
+    def mask_for(cx, cy, theta, period, x2, y2, symmetric=False):
         m_px = period / 2
         c, sn = jnp.cos(theta), jnp.sin(theta)
-        u = (c * (xs - cx) + sn * (ys - cy)) / m_px
-        v = (-sn * (xs - cx) + c * (ys - cy)) / m_px
+        u = (c * (x2 - cx) + sn * (y2 - cy)) / m_px
+        v = (-sn * (x2 - cx) + c * (y2 - cy)) / m_px
         return periodic_area_weight(u, v, n_modules, config, symmetric, m_px) * _disc_weight(
-            xs, ys, cx, cy, disc_radius - m_px, m_px
-        )
+            x2, y2, cx, cy, disc_radius - m_px, m_px)
 
     def solve_pose(kmat, gammas, weights, cx, cy):
         rhs0 = phase_pol - gammas
@@ -334,52 +490,59 @@ def _estimate_one(snapshot, rough, pixel_period, sign, n_modules: int, config: E
         basis = jnp.linalg.solve((coeff * w[:, None]).T @ coeff, (coeff * w[:, None]).T @ kmat)
         return centre, basis[0], basis[1]
 
-    def hann_pass(_, carry):
+    def hann_pass(carry):
         cx, cy, theta, period, ks, ku, kv, residual = carry
-        weight_mask = mask_for(cx, cy, theta, period)
-
-        def iterate(_, ks):
-            return fit_all(spectrum, ks, weight_mask)[0]
-
-        ks = jax.lax.fori_loop(0, config.iterations - 1, iterate, ks)
-        ks, gammas, weights, rms = fit_all(spectrum, ks, weight_mask)
+        weight_mask = mask_for(cx, cy, theta, period, xc2, yc2)
+        for _ in range(config.iterations - 1):  # static, short: unrolled
+            ks = fit_all(spectrum, ks, weight_mask)[0]
+        ks, gammas, weights, rms, band = fit_all(spectrum, ks, weight_mask)
         centre, ku, kv = solve_pose(ks, gammas, weights, cx, cy)
         theta = jnp.arctan2(ku[1] - kv[0], ku[0] + kv[1])
         period = 4 * jnp.pi / (jnp.linalg.norm(ku) + jnp.linalg.norm(kv))
-        return centre[0], centre[1], theta, period, ks, ku, kv, jnp.max(rms)
+        return centre[0], centre[1], theta, period, ks, ku, kv, jnp.max(rms), band[0] + band[1]
 
-    def symmetric_pass(_, carry):
+    def symmetric_pass(carry):
         # apodise the snapshot itself with the point-symmetric mask placed at the current
         # centre: the band-passed phases of a symmetric scene are odd about its centre, so the
         # fitted planes vanish exactly there (for any real band-pass). Slopes stay from above.
         cx, cy = carry
-        weight_mask = mask_for(cx, cy, theta, period, symmetric=True)
-        level = jnp.sum(weight_mask * snapshot) / jnp.sum(weight_mask)
-        sym_spectrum = jnp.fft.fft2(((snapshot - level) * weight_mask).astype(cdtype))
-        # the apodisation scales signal and noise alike: weight by |d|²/W² (regularised), not
-        # by |d|² alone, so the tapered edges keep their share of the information
-        fit_weight = weight_mask / (weight_mask**2 + 0.02)
-        k_fit, gammas, weights, _ = fit_all(sym_spectrum, ks, fit_weight)
+        full_mask = mask_for(cx, cy, theta, period, xf2, yf2, symmetric=True)
+        level = jnp.sum(full_mask * snapshot) / jnp.sum(full_mask)
+        sym_spectrum = jnp.fft.rfft2((snapshot - level) * full_mask)
+        # Fit weights: the apodisation W scales signal and noise alike, so |d|² alone would
+        # favour the mask's core; they are multiplied by B/(B² + ½), with B ≈ G∗W the mask
+        # blurred as the band-pass (a Gaussian G of σ = 1/σ_f px) blurs it: smooth on the
+        # coarse grid (dividing by W itself aliases there) and 0 where the field is only the
+        # band-pass's leakage beyond the mask.
+        m_px = period / 2
+        c, sn = jnp.cos(theta), jnp.sin(theta)
+        u = (c * (xc2 - cx) + sn * (yc2 - cy)) / m_px
+        v = (-sn * (xc2 - cx) + c * (yc2 - cy)) / m_px
+        blurred = periodic_area_weight(u, v, n_modules, config, True, m_px, 1 / (sigma_f * m_px))
+        blurred = blurred * _disc_weight(xc2, yc2, cx, cy, disc_radius - m_px,
+                                         jnp.sqrt(m_px**2 + (2 / sigma_f) ** 2))
+        fit_weight = blurred / (blurred**2 + 0.5)
+        k_fit, gammas, weights, _, _ = fit_all(sym_spectrum, ks, fit_weight)
         # planes re-expressed with the fixed frequencies, at the current centre
         gammas = gammas + (k_fit - ks) @ jnp.stack([cx, cy])
         centre, _, _ = solve_pose(ks, gammas, weights, cx, cy)
         return centre[0], centre[1]
 
     carry = (rough.x, rough.y, rough.theta, jnp.asarray(pixel_period, dtype), ks, ku, kv,
-             jnp.zeros((), dtype))
-    cx, cy, theta, period, ks, ku, kv, residual = jax.lax.fori_loop(
-        0, config.passes, hann_pass, carry
-    )
-    cx, cy = jax.lax.fori_loop(0, config.symmetric_passes, symmetric_pass, (cx, cy))
+             jnp.zeros((), dtype), jnp.zeros((), dtype))
+    for _ in range(config.passes):  # static, short: unrolled (faster than a loop under vmap)
+        carry = hann_pass(carry[:-1])
+    cx, cy, theta, period, ks, ku, kv, residual, band_power = carry
+    for _ in range(config.symmetric_passes):
+        cx, cy = symmetric_pass((cx, cy))
 
     theta_u = jnp.arctan2(ku[1], ku[0])
     theta_v = wrap_angle(jnp.arctan2(kv[1], kv[0]) - jnp.pi / 2)
     non_orth = wrap_angle(jnp.arctan2(kv[1], kv[0]) - theta_u - jnp.pi / 2)
-    band = jnp.exp(-((fx - ku[0]) ** 2 + (fy - ku[1]) ** 2) / (2 * sigma_f**2)) + jnp.exp(
-        -((fx - kv[0]) ** 2 + (fy - kv[1]) ** 2) / (2 * sigma_f**2)
-    )
+    if config.passes == 0:
+        band_power = jax.vmap(lambda k: bandpass(spectrum, k)[2])(ks[:2]).sum()
     # both half-planes hold the peaks (real image): count the band and its mirror
-    peak_power = 2 * jnp.sum(power * band) / (jnp.sum(power) + jnp.finfo(dtype).tiny)
+    peak_power = 2 * band_power / (total_power + jnp.finfo(dtype).tiny)
     theta = wrap_angle(theta)
     values = jnp.stack([cx, cy, theta, period, residual])
     status = jnp.where(
@@ -410,9 +573,31 @@ def _estimate_one(snapshot, rough, pixel_period, sign, n_modules: int, config: E
 
 
 @eqx.filter_jit
-def _estimate_batch(snapshots, rough, pixel_period, sign, n_modules, config):
-    fn = lambda im, r, p, sg: _estimate_one(im, r, p, sg, n_modules, config)
-    return jax.vmap(fn)(snapshots, rough, pixel_period, sign)
+def _estimate_batch(snapshots, rough, pixel_period, sign, n_modules, config, crop=None):
+    """The batched core (jit): ``crop`` None means ``config.band_window``, else S (exact at any
+    period, and slow: inside a caller's ``jit`` set ``band_window`` from :func:`crop_size`)."""
+    if crop is None:
+        crop = _static_crop(snapshots.shape[-1], None, config)
+    fn = lambda a: _estimate_one(*a, n_modules, config, crop)
+    # vmapped chunks of 8, in sequence: a chunk's full-size arrays stay in cache (≈ 1.4× faster
+    # on a CPU than one vmap over 64 snapshots of 256²)
+    return jax.lax.map(fn, (snapshots, rough, pixel_period, sign),
+                       batch_size=min(_CHUNK, snapshots.shape[0]))
+
+
+def _static_crop(size: int, pixel_period, config: EstimatorConfig) -> int:
+    """The crop size for the smallest period of the batch, or S when the periods are traced
+    (inside a user's ``jit``: give ``EstimatorConfig(band_window=...)`` to keep it small)."""
+    if config.band_window is not None:
+        return crop_size(size, 1.0, config)
+    if pixel_period is None:
+        return size
+    try:
+        periods = np.asarray(pixel_period, dtype=float)
+    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
+        return size
+    finite = periods[np.isfinite(periods) & (periods > 0)]
+    return crop_size(size, float(finite.min()), config) if finite.size else size
 
 
 def estimate(
@@ -431,7 +616,10 @@ def estimate(
     snapshots : (S, S) or (B, S, S) images (DN), float32 or float64, S static.
     rough : rough pose of each code in snapshot pixel coordinates (px, rad); its centre must be
         within about a quarter period, its angle within about 10°.
-    pixel_period : rough lattice period (px), within about 20 %; 4 px … S/4 px.
+    pixel_period : rough lattice period (px), within about 20 %; 4 px … S/4 px. When it is a
+        concrete array, its smallest value sizes the spectral windows (:func:`crop_size`; one
+        compilation per window size); when it is traced (``estimate`` called inside ``jit``),
+        the windows are the whole spectrum (S) unless ``config.band_window`` is set.
     n_modules : N (static).
     polarity : "bright", "dark", or a per-element sign (+1 bright, −1 dark).
     config : static :class:`EstimatorConfig`.
@@ -450,6 +638,7 @@ def estimate(
     batch = snapshots[None] if single else snapshots
     b = batch.shape[0]
     dtype = batch.dtype
+    crop = _static_crop(batch.shape[-1], pixel_period, config)
 
     def field(v):
         return jnp.broadcast_to(jnp.asarray(v, dtype), (b,))
@@ -460,5 +649,5 @@ def estimate(
             raise ValueError(f"polarity must be 'bright' or 'dark', got {polarity!r}")
         polarity = 1.0 if polarity == "bright" else -1.0
     out = _estimate_batch(batch, rough_b, field(pixel_period), field(polarity), int(n_modules),
-                          config)
+                          config, crop)
     return jax.tree_util.tree_map(lambda a: a[0], out) if single else out

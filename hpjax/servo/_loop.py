@@ -39,7 +39,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from .._pose import Pose, wrap_angle
 from ..estimate._phase import OK as _ESTIMATE_OK
-from ..estimate._phase import EstimatorConfig, _estimate_batch
+from ..estimate._phase import EstimatorConfig, _estimate_batch, with_band_window
 from ..layout import HPCode
 from ._control import Controller, command
 from ._robot import Stage, as_float, rotation, stage_displacement, stage_step
@@ -259,6 +259,10 @@ def servo_loop(setup: ServoSetup, initial_error, every_frame, key) -> ServoTrace
     rows, cols = mic.frame_shape
     codes = setup.codes
     lam_px = setup.pixel_period
+    try:  # the estimator runs inside this jit: size its spectral windows from the period
+        estimator = with_band_window(setup.estimator, s_win, 0.8 * float(lam_px))
+    except (TypeError, jax.errors.ConcretizationTypeError):
+        estimator = setup.estimator  # traced period: whole-spectrum windows
     every_frame = jnp.asarray(every_frame, bool)
     initial_error = jnp.asarray(initial_error, dtype)
 
@@ -299,7 +303,7 @@ def servo_loop(setup: ServoSetup, initial_error, every_frame, key) -> ServoTrace
         oxf, oyf = ox.astype(dtype), oy.astype(dtype)
         rough = Pose(carry.prev[:, 0] - oxf, carry.prev[:, 1] - oyf, carry.prev[:, 2])
         est = _measure(images, rough, carry.period_px, jnp.ones(2, dtype), setup.n_modules,
-                       setup.estimator)
+                       estimator)
         meas = jnp.stack([est.pose.x + oxf, est.pose.y + oyf, est.pose.theta], axis=-1)
 
         # per-code checks; a lost code keeps its last good pose (nothing non-finite flows on)
