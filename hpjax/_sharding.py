@@ -255,6 +255,7 @@ def estimate_sharded(snapshots, rough, pixel_period, *, n_modules: int = 33,
     """
     from ._pose import Pose
     from .estimate import EstimatorConfig
+    from .estimate._phase import with_band_window
 
     config = EstimatorConfig() if config is None else config
     snaps = snapshots if isinstance(snapshots, (np.ndarray, jax.Array)) else np.asarray(snapshots)
@@ -273,5 +274,10 @@ def estimate_sharded(snapshots, rough, pixel_period, *, n_modules: int = 33,
 
     inputs = (snaps, Pose(field(rough.x), field(rough.y), field(rough.theta)),
               field(pixel_period), field(polarity))
+    # the mapped estimator sees traced periods: size its spectral windows from them here
+    periods = np.asarray(inputs[2], float)
+    periods = periods[np.isfinite(periods) & (periods > 0)]
+    if periods.size:
+        config = with_band_window(config, snaps.shape[-1], float(periods.min()))
     return sharded_map(_estimate_one(int(n_modules), config), inputs, devices=devices,
                        mesh=mesh, chunk=chunk, block=block, spmd=spmd)
