@@ -44,7 +44,6 @@ import numpy as np
 
 import hpjax
 from hpjax._progress import Progress
-from hpjax.bounds import noise_free_image
 from hpjax.render import expose
 from studies._common import run_and_write, study_mesh, write_rows
 
@@ -66,29 +65,8 @@ def patch_estimator(n_modules: int) -> hpjax.EstimatorConfig:
         symmetric_border=-t / 2, symmetric_corner=-100.0 / s, symmetric_taper=t)
 
 
-class DotPatch(hpjax.HPCode):
-    """A finder-less P×P dot patch on N = 2P − 1 modules (dots at even rows and columns).
-
-    Renders through :func:`hpjax.render` like an :class:`hpjax.HPCode` (the renderer reads only
-    ``n_modules``, ``module_size`` and ``modules``); it has no finders and no ID.
-    """
-
-    def __post_init__(self):
-        n = int(self.n_modules)
-        if n < 3 or n % 2 == 0:
-            raise ValueError(f"a dot patch needs an odd number of modules ≥ 3, got {n}")
-        object.__setattr__(self, "n_modules", n)
-        object.__setattr__(self, "period", float(self.period))
-        object.__setattr__(self, "marker_id", 0)
-
-    @property
-    def modules(self) -> np.ndarray:
-        r, c = np.indices((self.n_modules, self.n_modules))
-        return (r % 2 == 0) & (c % 2 == 0)
-
-    @property
-    def id_bits(self) -> int:
-        return 0
+DotPatch = hpjax.DotPatch
+"""The finder-less P×P dot patch on N = 2P − 1 modules (:class:`hpjax.DotPatch`)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -197,65 +175,39 @@ def _angle(d):
     return np.angle(np.exp(1j * np.asarray(d)))
 
 
-def ml_fit(image, start, cfg: Config, p: int, iterations: int | None = None):
-    """Maximum-likelihood pose of a patch in a noisy snapshot (Gauss–Newton).
+REFINE_TOL = 1e-3
+"""rtol = atol of the ML refinement (:func:`hpjax.refine_batch`): its last steps are then
+≲ 1e-3 px, ≪ the bound (≥ 0.016 px here), in 3–4 LM steps from P = 17 (≈ 7 at P = 5)."""
 
-    The model is the renderer's noise-free image (:func:`hpjax.bounds.noise_free_image`, the
-    forward model of :func:`hpjax.refine` and :func:`hpjax.crlb`); the parameters are x, y (px),
-    θ (rad), the pixel size, the background and the contrast (DN) — the CRLB's parameters —
-    scaled to O(1) as in :func:`hpjax.refine` (offsets in px, R·Δθ and R·Δlog s with R the
-    patch's half side in px, ΔDN / contrast); residuals are divided by the noise std, so for
-    Gaussian noise the least-squares solution is the ML estimate. From the phase estimate the
-    problem is nearly linear at the noise scale, so a few undamped Gauss–Newton steps converge
-    (linearly: each step ≈ ¼ of the previous at P = 5, 1 % at P = 17); the last step's x, y
-    size (px) is returned, ≪ the CRLB when converged. :func:`hpjax.refine` does the
-    same with Levenberg–Marquardt for an HP code, but cannot take a finder-less patch (it
-    rebuilds the layout from the marker's N). ``start`` = (x, y, θ, pixel size); ``iterations``
-    None: 4 for P ≤ 9, else 3. Returns (x, y, θ) and the last step (px).
+
+def ml_fit(image, start, cfg: Config, p: int):
+    """Maximum-likelihood pose of a patch in a noisy snapshot: :func:`hpjax.refine_batch`.
+
+    Levenberg–Marquardt (optimistix) against the renderer — the forward model of
+    :func:`hpjax.crlb` — with the CRLB's parameters: x, y (px), θ (rad), the pixel size, the
+    background and the contrast (DN); the PSF σ is fixed at the camera's. Residuals are divided
+    by the noise std √(650² + 1/12) DN, so the least-squares solution is the Gaussian ML
+    estimate. ``start`` = (x, y, θ, pixel size); jit/vmap-able. Returns (x, y, θ) and the
+    refinement status (0 "converged", :data:`hpjax.estimate._refine.REFINE_STATUS`).
     """
-    from hpjax.render._optics import window_half_width  # the renderer's module window
-
     code = DotPatch(2 * p - 1, cfg.pixel_period)
-    _, cam = cfg.cameras(p)
-    shape = cam.shape
-    hs = (window_half_width(code, 1.05, cfg.psf_sigma),)
-    std = math.sqrt(cfg.noise_std**2 + 1 / 12)
-    radius = code.size / 2
-    x0, y0, th0, s0 = start
-    b0, c0 = cfg.background, cfg.contrast
-
-    def unpack(q):
-        return (x0 + q[0], y0 + q[1], th0 + q[2] / radius, s0 * jnp.exp(q[3] / radius),
-                b0 + c0 * q[4], c0 * (1 + q[5]))
-
-    def residuals(q):
-        x, y, th, s, b, c = unpack(q)
-        model = noise_free_image((code,), (hpjax.Pose(x, y, th),), shape, pixel_size=s,
-                                 psf_sigma=cfg.psf_sigma, background=b, contrast=c, sign=1.0,
-                                 quadrature=cfg.quadrature, hs=hs)
-        return ((image - model) / std).reshape(-1)
-
-    def step(q, _):
-        r, lin = jax.linearize(residuals, q)
-        jac = jax.vmap(lin, out_axes=1)(jnp.eye(6, dtype=q.dtype))
-        dq = jnp.linalg.solve(jac.T @ jac, jac.T @ r)
-        return q - dq, jnp.max(jnp.abs(dq[:2]))
-
-    if iterations is None:
-        iterations = 4 if p <= 9 else 3
-    q, steps = jax.lax.scan(step, jnp.zeros(6, image.dtype), None, length=iterations)
-    x, y, th, _, _, _ = unpack(q)
-    return jnp.stack([x, y, th]), steps[-1]
+    _, cam = cfg.cameras(p)  # traced fields under jit: the model's sizes from the hints
+    r = hpjax.refine_batch(image, code, hpjax.Pose(start[0], start[1], start[2]), start[3], cam,
+                           fit_psf=False, std=False, rtol=REFINE_TOL, atol=REFINE_TOL,
+                           pixel_size_hint=1.0, psf_sigma_hint=cfg.psf_sigma)
+    return r.pose.as_array(), r.status
 
 
 @functools.lru_cache(maxsize=64)
 def _refiner(cfg: Config, p: int):
+    """jit(lax.map(render the noisy image → :func:`ml_fit`)) for count ``p``: the same noisy
+    images as the sweep (same keys), 4 fits vmapped per step."""
+    code = DotPatch(2 * p - 1, cfg.pixel_period)
     _, noisy = cfg.cameras(p)
 
     def one(args):
         truth, start, key = args
-        img = hpjax.render(DotPatch(2 * p - 1, cfg.pixel_period), truth, noisy, key=key)
-        return ml_fit(img, start, cfg, p)
+        return ml_fit(hpjax.render(code, truth, noisy, key=key), start, cfg, p)
 
     @jax.jit
     def run_all(truth, start, keys):
@@ -331,11 +283,11 @@ def run(config: Config, progress: bool = True, devices=None) -> Results:
                 start = (jnp.asarray(pn[:m, 0]), jnp.asarray(pn[:m, 1]), jnp.asarray(pn[:m, 2]),
                          jnp.asarray(cfg.pixel_period / np.asarray(period_n)[:m]))
                 tsub = hpjax.Pose(truth.x[:m], truth.y[:m], truth.theta[:m])
-                fit, last = _refiner(cfg, p)(tsub, start, keys[:m])
+                fit, status = _refiner(cfg, p)(tsub, start, keys[:m])
                 d = np.asarray(fit) - tr[:m]
                 d[:, 2] = _angle(d[:, 2])
                 er[i] = d
-                rok[i] = np.asarray(last) < 0.05 * bounds[i, :2].min()  # converged
+                rok[i] = np.asarray(status) == 0  # LM converged
                 t_ref += _time.perf_counter() - t
             bar.update(1)
     return Results(config=cfg, periods=np.asarray(cfg.periods), err_perfect=ep, err_noisy=en,
