@@ -92,6 +92,9 @@ class EstimatorConfig(eqx.Module):
     band_window : side (bins) of the spectral window inverse-transformed around each peak
         (None: sized from the rough period by :func:`crop_size`).
     crop_sigmas : half-width of that window in band-pass σ, when sized from the period.
+    search_radius : radius of the spectral peak search around the rough lattice frequency, as
+        a fraction of it (0: no search, start from the rough period and angle — for small,
+        noisy snapshots whose rough pose is good: a noise peak can win the search there).
     min_peak : smallest accepted fraction of the snapshot's AC energy in the fundamental band.
     max_residual : largest accepted weighted rms phase residual of a plane fit (rad).
     """
@@ -116,6 +119,7 @@ class EstimatorConfig(eqx.Module):
     layout: str = eqx.field(static=True, default="hp")
     band_window: int | None = eqx.field(static=True, default=None)
     crop_sigmas: float = eqx.field(static=True, default=3.5)
+    search_radius: float = eqx.field(static=True, default=0.25)
     min_peak: float = eqx.field(static=True, default=1e-3)
     max_residual: float = eqx.field(static=True, default=1.0)
 
@@ -435,8 +439,11 @@ def _estimate_one(snapshot, rough, pixel_period, sign, n_modules: int, config: E
     # fundamental peaks near the rough lattice
     k0 = two_pi / pixel_period
     c0, s0 = jnp.cos(rough.theta), jnp.sin(rough.theta)
-    ku = peak_search(k0 * jnp.stack([c0, s0]), 0.25 * k0)
-    kv = peak_search(k0 * jnp.stack([-s0, c0]), 0.25 * k0)
+    if config.search_radius > 0:
+        ku = peak_search(k0 * jnp.stack([c0, s0]), config.search_radius * k0)
+        kv = peak_search(k0 * jnp.stack([-s0, c0]), config.search_radius * k0)
+    else:  # the rough lattice as it is (a small, noisy snapshot has no reliable peak)
+        ku, kv = k0 * jnp.stack([c0, s0]), k0 * jnp.stack([-s0, c0])
     comps = _COMPONENTS if config.diagonals else _COMPONENTS[:2]
     coeff = jnp.asarray(comps, dtype)  # (P, 2): k_i = m k_u + n k_v
     ks = coeff @ jnp.stack([ku, kv])  # (P, 2)
