@@ -18,9 +18,9 @@ the noisy estimates of the first ``n_refine`` poses at the counts ``refine_perio
 and 7 cannot be HP codes. The sweep therefore uses, at every P, a finder-less P×P dot patch
 (:class:`DotPatch`): the quantity studied is the periodic area's size; the finders only give the
 rough pose, which the study takes from the truth plus a realistic coarse-detection error
-(σ = 0.1 px, 2 mrad). The estimator is told the layout through its mask options (the whole
-N×N square, no finder corners, no ID row: :func:`patch_estimator`); everything else is its
-default.
+(σ = 0.1 px, 2 mrad). The estimator is told the layout (``EstimatorConfig(layout="patch")``:
+the whole N×N square, no finder corners, no ID row) and starts from the rough lattice
+(:func:`patch_estimator`); everything else is its default.
 
 VERNIER-like conditions: pixel period 5 px (2.5 px modules), Gaussian PSF σ = 1 px, 4×4-node
 pixel-aperture quadrature → here 3×3 (``quadrature=3``: 1.3e-6 of the contrast from 4×4, 1.5×
@@ -50,19 +50,13 @@ from studies._common import run_and_write, study_mesh, write_rows
 NAME = "sizing"
 
 def patch_estimator(n_modules: int) -> hpjax.EstimatorConfig:
-    """The estimator's defaults, with its periodic-area mask set to a finder-less patch of
-    ``n_modules``: the whole square (the mask's 50 % edge on the patch edge: border = −taper/2),
-    no finder corners (a corner margin of −100 modules puts them outside any patch), no ID-row
-    or blur margin, and a 1-module taper at every N. The estimator shrinks margins and taper by
-    s = min(1, max(¼, (N − 17)/16)) for small HP codes (:func:`periodic_area_weight` in
-    ``hpjax/estimate/_phase.py``), which a patch has no finders to need, so the taper is given
-    as 1/s (a ¼-module taper instead costs 100× in perfect-image accuracy at P = 5: 1e-3 px).
-    """
-    s = min(1.0, max(0.25, (n_modules - 17) / 16))
-    t = 1.0 / s
-    return hpjax.EstimatorConfig(
-        border_margin=-t / 2, blur_margin=0.0, id_margin=0.0, corner_margin=-100.0 / s, taper=t,
-        symmetric_border=-t / 2, symmetric_corner=-100.0 / s, symmetric_taper=t)
+    """The estimator's defaults for a finder-less patch (``layout="patch"``: the masks are the
+    whole N×N square, 50 % on its edge, 1-module taper), started from the rough lattice without
+    a spectral peak search (``search_radius=0``): the rough pose here is good (0.1 px, 2 mrad,
+    the period known), and in a small noisy snapshot a noise peak can win the search (at P = 17
+    it gave 2 % of gross angle errors). Below N = 17 (P < 9) the diagonal peaks are left out:
+    in noise they are too weak there and gave gross angle errors at P = 5 (1 in 60)."""
+    return hpjax.EstimatorConfig(layout="patch", search_radius=0.0, diagonals=n_modules >= 17)
 
 
 DotPatch = hpjax.DotPatch

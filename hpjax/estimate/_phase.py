@@ -148,7 +148,8 @@ class PhaseEstimate(eqx.Module):
     theta_u, theta_v : angle (rad) of each direction (θ_v measured from +v, so both ≈ θ).
     non_orthogonality : angle(k_v) − angle(k_u) − π/2 (rad).
     peak_power : fraction of the snapshot's AC spectral energy in the fundamental bands.
-    residual_rms : largest weighted rms phase residual of the plane fits (rad).
+    residual_rms : the larger weighted rms phase residual of the two fundamentals' plane fits
+        (rad).
     status : 0 when ok, else a code of ``STATUS_NAMES``.
     """
 
@@ -318,8 +319,8 @@ def _plane_fit(base, dk, grid, weight_mask, size, steps: int = 3):
     separable and the weights m|z| do not depend on the plane, so every moment
     Σ m|z| z·f(x)·g(y) is a bilinear form eyᵀ·(m|z|·base)·ex: a step costs two small matrix
     products. Returns the frequency correction β (rad/px), the phase γ at the origin of the
-    residual plane (φ − carrier·p = (dk + β)·p + γ), the sum of weights Σ m|z|² and the
-    weighted rms phase residual (rad).
+    residual plane (φ − carrier·p = (dk + β)·p + γ), the component's weight for the pose
+    solve (Σ m|z|² × coherence⁵) and the weighted rms phase residual (rad).
     """
     dtype = grid.dtype
     power = base.real**2 + base.imag**2
@@ -356,7 +357,12 @@ def _plane_fit(base, dk, grid, weight_mask, size, steps: int = 3):
         k, (gamma, coherent) = step(k, None)
     # rms from the weighted mean cosine of the residual phase (last step), weights m|z|²
     rms = jnp.sqrt(jnp.maximum(2 * (1 - coherent / sw), 0.0))
-    return k - dk, gamma, sw, rms
+    # weight of this component (for the pose solve): Σ m|z|² times its coherence⁵, coherence
+    # = Σ m|z|² cos(res) / Σ m|z|² (≈ 1 for a clean field, small where noise dominates): noise
+    # adds to Σ m|z|² but not to the coherent part, and a weak component (a diagonal of a
+    # small noisy patch) then counts little instead of bringing its 2π errors
+    coherence = jnp.clip(coherent / sw, 0.0, 1.0)
+    return k - dk, gamma, sw * coherence**5, rms
 
 
 def _tukey_window(s: int) -> np.ndarray:
@@ -506,7 +512,10 @@ def _estimate_one(snapshot, rough, pixel_period, sign, n_modules: int, config: E
         centre, ku, kv = solve_pose(ks, gammas, weights, cx, cy)
         theta = jnp.arctan2(ku[1] - kv[0], ku[0] + kv[1])
         period = 4 * jnp.pi / (jnp.linalg.norm(ku) + jnp.linalg.norm(kv))
-        return centre[0], centre[1], theta, period, ks, ku, kv, jnp.max(rms), band[0] + band[1]
+        # the fit residual of the fundamentals (the diagonals of a small noisy patch can be
+        # noise-dominated; they then weigh little in the pose, and need not fail it)
+        return (centre[0], centre[1], theta, period, ks, ku, kv, jnp.max(rms[:2]),
+                band[0] + band[1])
 
     def symmetric_pass(carry):
         # apodise the snapshot itself with the point-symmetric mask placed at the current
