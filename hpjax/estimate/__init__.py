@@ -11,6 +11,8 @@ from ._marker import Marker as Marker
 from ._phase import STATUS_NAMES as STATUS_NAMES
 from ._phase import EstimatorConfig as EstimatorConfig
 from ._phase import PhaseEstimate as PhaseEstimate
+from ._phase import crop_size as crop_size
 from ._phase import estimate as estimate
+from ._phase import with_band_window as with_band_window
 from ._refine import refine as refine
 from ._relative import relative_pose as relative_pose
