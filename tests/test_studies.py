@@ -172,8 +172,8 @@ def test_sizing_full(tmp_path):
         f = row[p, "perfect"]
         assert _f(f["std_x_px"]) <= 1e-4 and _f(f["std_y_px"]) <= 1e-4, p
         assert _f(f["std_theta_rad"]) <= 5e-6, p
-    # regression bars of the noisy estimator where it is out of its low-SNR threshold regime
-    for p in (q for q in periods if q >= 11):
+    # regression bars of the noisy estimator (measured 0.96–1.44 in x, y, 0.93–1.29 in θ)
+    for p in periods:
         n = row[p, "noisy"]
         assert max(_f(n["ratio_x"]), _f(n["ratio_y"])) <= 1.5 and _f(n["ratio_theta"]) <= 1.8, p
     for p in (q for q in periods if (q, "refined") in row):
