@@ -183,7 +183,9 @@ def periodic_area_weight(u, v, n_modules: int, config: EstimatorConfig, symmetri
     point-symmetric content: the code square less the ID row and its mirror (the last row) and
     less all four corners (or, with ``symmetric_mask="pair"``, only the corner finder and its
     mirror: the right and bottom finders are each other's mirror image). The sides carry no ID
-    and need no border.
+    and need no border. ``spread`` (modules; symmetric passes): the mask convolved with a
+    Gaussian of that σ, as the band-pass blurs it (the fit weights of the symmetric passes).
+    ``module_px``: the module size (px), for ``blur_margin``.
     For N < 33 the margins and taper shrink (down to ¼ at N = 17) so that some area is left.
 
     ``config.layout == "patch"`` (a finder-less dot patch): the whole N×N square in both kinds
