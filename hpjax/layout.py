@@ -27,6 +27,17 @@ FINDER_SIZE = 7
 FINDER_NAMES = ("corner", "right", "bottom")
 
 
+def _check_period(period) -> float:
+    """``period`` as a positive finite float, else ValueError."""
+    try:
+        value = float(period)
+    except (TypeError, ValueError):
+        raise ValueError(f"period must be a positive number, got {period!r}") from None
+    if not np.isfinite(value) or value <= 0:
+        raise ValueError(f"period must be positive and finite, got {period!r}")
+    return value
+
+
 def _check_n_modules(n_modules: int) -> int:
     if isinstance(n_modules, bool) or not isinstance(n_modules, (int, np.integer)):
         raise ValueError(f"n_modules must be an integer, got {n_modules!r}")
@@ -92,12 +103,7 @@ class HPCode:
 
     def __post_init__(self):
         n = _check_n_modules(self.n_modules)
-        try:
-            period = float(self.period)
-        except (TypeError, ValueError):
-            raise ValueError(f"period must be a positive number, got {self.period!r}") from None
-        if not np.isfinite(period) or period <= 0:
-            raise ValueError(f"period must be positive and finite, got {self.period!r}")
+        period = _check_period(self.period)
         if isinstance(self.marker_id, bool) or not isinstance(self.marker_id, (int, np.integer)):
             raise ValueError(f"marker_id must be an integer, got {self.marker_id!r}")
         bits = id_bit_count(n)
@@ -275,12 +281,7 @@ class DotPatch(HPCode):
             raise ValueError(f"n_modules must be an integer, got {n!r}")
         if int(n) < 3 or int(n) % 2 == 0:
             raise ValueError(f"a dot patch needs an odd number of modules ≥ 3, got {n}")
-        try:
-            period = float(self.period)
-        except (TypeError, ValueError):
-            raise ValueError(f"period must be a positive number, got {self.period!r}") from None
-        if not np.isfinite(period) or period <= 0:
-            raise ValueError(f"period must be positive and finite, got {self.period!r}")
+        period = _check_period(self.period)
         if isinstance(self.marker_id, bool) or self.marker_id != 0:
             raise ValueError(f"a dot patch carries no ID (marker_id 0), got {self.marker_id!r}")
         object.__setattr__(self, "n_modules", int(n))

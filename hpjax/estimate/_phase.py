@@ -422,13 +422,13 @@ def _estimate_one(snapshot, rough, pixel_period, sign, n_modules: int, config: E
 
     search = _search_size(crop, config)
     q_search = np.arange(search) - search // 2  # bin offsets, centred
+    q_search_freq = jnp.asarray(q_search * (two_pi / s), dtype)  # rad/px
 
     def peak_search(k_expected, radius):
         """Sub-bin location of the largest spectral peak within ``radius`` of ``k_expected``."""
         vals, carrier = crop_at(spectrum, k_expected, q_search)
         power = vals.real**2 + vals.imag**2
-        fx = carrier[0] + jnp.asarray(q_search * (two_pi / s), dtype)
-        fy = carrier[1] + jnp.asarray(q_search * (two_pi / s), dtype)
+        fx, fy = carrier[0] + q_search_freq, carrier[1] + q_search_freq
         d2 = (fx[None, :] - k_expected[0]) ** 2 + (fy[:, None] - k_expected[1]) ** 2
         idx = jnp.argmax(jnp.where(d2 <= radius**2, power, -1.0))
         iy, ix = idx // search, idx % search
@@ -482,13 +482,17 @@ def _estimate_one(snapshot, rough, pixel_period, sign, n_modules: int, config: E
             bases, ks - carriers, grid, weight_mask, s)
         return ks + beta, gamma, sw, rms, band
 
-    def mask_for(cx, cy, theta, period, x2, y2, symmetric=False):
+    def mask_for(cx, cy, theta, period, x2, y2, symmetric=False, blur_px=None):
+        """The mask at points (x2, y2) px; ``blur_px``: blurred by a Gaussian of that σ (px),
+        the disc's edge widened to match."""
         m_px = period / 2
         c, sn = jnp.cos(theta), jnp.sin(theta)
         u = (c * (x2 - cx) + sn * (y2 - cy)) / m_px
         v = (-sn * (x2 - cx) + c * (y2 - cy)) / m_px
-        return periodic_area_weight(u, v, n_modules, config, symmetric, m_px) * _disc_weight(
-            x2, y2, cx, cy, disc_radius - m_px, m_px)
+        spread = None if blur_px is None else blur_px / m_px
+        width = m_px if blur_px is None else jnp.sqrt(m_px**2 + (2 * blur_px) ** 2)
+        return periodic_area_weight(u, v, n_modules, config, symmetric, m_px, spread) * (
+            _disc_weight(x2, y2, cx, cy, disc_radius - m_px, width))
 
     def solve_pose(kmat, gammas, weights, cx, cy):
         rhs0 = phase_pol - gammas
@@ -532,13 +536,7 @@ def _estimate_one(snapshot, rough, pixel_period, sign, n_modules: int, config: E
         # blurred as the band-pass (a Gaussian G of σ = 1/σ_f px) blurs it: smooth on the
         # coarse grid (dividing by W itself aliases there) and 0 where the field is only the
         # band-pass's leakage beyond the mask.
-        m_px = period / 2
-        c, sn = jnp.cos(theta), jnp.sin(theta)
-        u = (c * (xc2 - cx) + sn * (yc2 - cy)) / m_px
-        v = (-sn * (xc2 - cx) + c * (yc2 - cy)) / m_px
-        blurred = periodic_area_weight(u, v, n_modules, config, True, m_px, 1 / (sigma_f * m_px))
-        blurred = blurred * _disc_weight(xc2, yc2, cx, cy, disc_radius - m_px,
-                                         jnp.sqrt(m_px**2 + (2 / sigma_f) ** 2))
+        blurred = mask_for(cx, cy, theta, period, xc2, yc2, symmetric=True, blur_px=1 / sigma_f)
         fit_weight = blurred / (blurred**2 + 0.5)
         k_fit, gammas, weights, _, _ = fit_all(sym_spectrum, ks, fit_weight)
         # planes re-expressed with the fixed frequencies, at the current centre
