@@ -29,7 +29,10 @@ def gauss_legendre(order: int) -> tuple[np.ndarray, np.ndarray]:
 def window_half_width(code: HPCode, pixel_size, psf_sigma) -> int | None:
     """Half width h (modules) of the window of modules that can reach a pixel, or None.
 
-    None when pixel size or σ are traced (unknown at trace time): the whole grid is used then.
+    A quadrature node lies within 0.75 px of its pixel centre (√2·½ px at most) and the cell
+    of a pixel centre's module is in the window, so h modules on either side of it reach
+    ``TAIL_SIGMAS``·σ + 0.75 px beyond any node. None when pixel size or σ are traced (unknown
+    at trace time): the whole grid is used then.
     """
     try:
         s = float(np.asarray(pixel_size))
@@ -37,7 +40,7 @@ def window_half_width(code: HPCode, pixel_size, psf_sigma) -> int | None:
     except Exception:
         return None
     m_px = code.module_size / s
-    h = math.ceil((TAIL_SIGMAS * sigma + 0.75) / m_px) + 1
+    h = math.ceil((TAIL_SIGMAS * sigma + 0.75) / m_px)
     return None if 2 * h + 1 >= code.n_modules + 2 else h
 
 
