@@ -291,7 +291,8 @@ def _measure(img, codes: list[CoarseCode], snapshot, config,
         result = estimate(
             batch,
             rough,
-            column((c.pixel_period for c in members), 8.0),
+            # padding slots repeat a member's period: the smallest period sizes the windows
+            column((c.pixel_period for c in members), members[0].pixel_period),
             n_modules=n,
             polarity=column((1.0 if c.polarity == "bright" else -1.0 for c in members), 1.0),
             config=config,
