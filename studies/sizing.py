@@ -55,8 +55,16 @@ def patch_estimator(n_modules: int) -> hpjax.EstimatorConfig:
     a spectral peak search (``search_radius=0``): the rough pose here is good (0.1 px, 2 mrad,
     the period known), and in a small noisy snapshot a noise peak can win the search (at P = 17
     it gave 2 % of gross angle errors). Below N = 17 (P < 9) the diagonal peaks are left out:
-    in noise they are too weak there and gave gross angle errors at P = 5 (1 in 60)."""
-    return hpjax.EstimatorConfig(layout="patch", search_radius=0.0, diagonals=n_modules >= 17)
+    in noise they are too weak there and gave gross angle errors at P = 5 (1 in 60).
+
+    The symmetric passes' mask reaches half a module into the background around the isolated
+    patch (``symmetric_side_border=-0.5``; uniform background is symmetric content too), so
+    the outer dots keep their full weight: over 300 poses the noisy x, y errors fell from
+    1.35 to 1.23× the CRLB at P = 5, from 1.18/1.05 to 1.14/1.00 at P = 9 and stayed at
+    1.03/0.99 at P = 17; noise-free errors stay ≤ 7e-5 px (max) at P = 5, 2e-5 px at P = 17.
+    A whole module out brings no further gain, two modules out reach the estimator's disc."""
+    return hpjax.EstimatorConfig(layout="patch", search_radius=0.0, diagonals=n_modules >= 17,
+                                 symmetric_side_border=-0.5)
 
 
 DotPatch = hpjax.DotPatch
@@ -79,7 +87,7 @@ class Config:
     rough_xy: float = 0.1
     rough_theta: float = 2e-3
     n_crlb: int = 4
-    n_refine: int = 30
+    n_refine: int = 100
     refine_periods: tuple[int, ...] = (5, 9, 17, 31)
     batch_size: int = 10
     seed: int = 0

@@ -88,7 +88,8 @@ class EstimatorConfig(eqx.Module):
         bottom-right corner is plain dots and lengthens the lever arm for θ) or "all".
     layout : "hp" (an HP code: finders, ID row) or "patch" (a finder-less dot patch of N
         modules: the masks are the whole N×N square, 50 % on its edge, with no corner, ID or
-        blur margin, whatever N).
+        blur margin, whatever N; the symmetric mask's edge moves out by
+        −``symmetric_side_border`` modules on all four sides).
     band_window : side (bins) of the spectral window inverse-transformed around each peak
         (None: sized from the rough period by :func:`crop_size`).
     crop_sigmas : half-width of that window in band-pass σ, when sized from the period.
@@ -189,7 +190,8 @@ def periodic_area_weight(u, v, n_modules: int, config: EstimatorConfig, symmetri
     For N < 33 the margins and taper shrink (down to ¼ at N = 17) so that some area is left.
 
     ``config.layout == "patch"`` (a finder-less dot patch): the whole N×N square in both kinds
-    of pass, 50 % on its edge, with a taper of ``taper`` (``symmetric_taper``) modules.
+    of pass, 50 % on its edge, with a taper of ``taper`` (``symmetric_taper``) modules; the
+    symmetric mask's 50 % edge lies −``symmetric_side_border`` modules outside the square.
     """
     half = n_modules / 2
     if config.layout == "patch":
@@ -198,6 +200,8 @@ def periodic_area_weight(u, v, n_modules: int, config: EstimatorConfig, symmetri
         if symmetric:
             tw = tw if config.symmetric_taper is None else config.symmetric_taper
             step = _septic_step if spread is None else _widened_step(tw, spread)
+            # a negative side border reaches into the background (all four sides: no ID)
+            half = half - (config.symmetric_side_border or 0.0)
         return step((half - jnp.abs(u)) / tw) * step((half - jnp.abs(v)) / tw)
     # small codes (N < 33) are mostly finders: shrink the margins so some area is left
     shrink = min(1.0, max(0.25, (n_modules - 17) / 16))
