@@ -6,9 +6,10 @@ one 2-D complex FFT of a single S×S array (complex64 / complex128) in the same 
 snapshots per second and the ratios *time per snapshot / one FFT* ("snap/fft", the FFT of one
 array alone, in cache) and *time per snapshot / one FFT inside a batch* ("snap/bfft": per array
 of a jit-compiled FFT of the whole (64, S, S) stack, which does not fit in cache — the FFT of a
-snapshot as it costs in the estimator's setting), and the spectral window W (bins) the
-estimator inverse-transforms around each peak. Ratios carry over between machines better than
-the raw times. No thresholds.
+snapshot as it costs in the estimator's setting), the spectral window W (bins) the
+estimator inverse-transforms around each peak and its number of symmetric passes ("sym";
+``--symmetric-passes auto,2`` times the automatic choice and two passes in one run). Ratios
+carry over between machines better than the raw times. No thresholds.
 
 The snapshots are rendered once (4 noise-free 512×512 poses, pixel size 1, σ_PSF = 1 px; the
 S = 256 ones are their central crops), then tiled to the batch with independent shot + read
@@ -81,14 +82,15 @@ def make_batch(images, truth, size: int, batch: int, dtype, rng):
 
 
 def bench(images, truth, size: int, dtype: str, batch: int, repeats: int, budget: float,
-          seed: int = 1) -> dict:
+          seed: int = 1, symmetric_passes: int | None = None) -> dict:
     rng = np.random.default_rng(seed)
     args, t = make_batch(images, truth, size, batch, np.dtype(dtype), rng)
 
     start = time.perf_counter()
     # inside a jit the rough periods are traced: size the spectral windows from them here, as a
     # user's jit must (hpjax.estimate does it itself when called with concrete periods)
-    config = with_band_window(hpjax.EstimatorConfig(), size, float(np.min(np.asarray(args[2]))))
+    config = with_band_window(hpjax.EstimatorConfig(symmetric_passes=symmetric_passes), size,
+                              float(np.min(np.asarray(args[2]))))
     est = jax.jit(lambda s, r, p: hpjax.estimate(s, r, p, n_modules=33, config=config))
     est = est.lower(*args).compile()
     compile_s = time.perf_counter() - start
@@ -111,6 +113,7 @@ def bench(images, truth, size: int, dtype: str, batch: int, repeats: int, budget
     t_bfft = batched_fft_seconds(size, batch, dtype)
     return dict(size=size, dtype=dtype, batch=batch, t=t_est, n=len(times), first=times[0],
                 compile=compile_s, fft=t_fft, bfft=t_bfft, window=config.band_window,
+                passes=config.symmetric_passes,
                 ok=int((status == 0).sum()),
                 err=float(np.median(err[status == 0])) if (status == 0).any() else float("nan"))
 
@@ -133,6 +136,9 @@ def main(argv=None) -> None:
     parser.add_argument("--budget", type=float, default=15.0,
                         help="seconds of timed estimator calls per configuration before "
                              "stopping early (at least one call)")
+    parser.add_argument("--symmetric-passes", default="auto",
+                        help="comma list of symmetric passes to time: 'auto' (the default, "
+                             "hpjax.estimate._phase.symmetric_pass_count) or a number")
     parser.add_argument("--time-limit", type=float, default=170.0,
                         help="seconds for the whole run: a configuration whose predicted "
                              "call would overrun its share gets a smaller batch (printed); "
@@ -146,12 +152,14 @@ def main(argv=None) -> None:
     print(f"rendered {N_POSES} {RENDER_SIZE}×{RENDER_SIZE} snapshots in "
           f"{time.perf_counter() - t:.1f} s")
     print(f"{'S':>4} {'dtype':8} {'batch s':>8} {'snaps/s':>8} {'fft ms':>8} {'snap/fft':>9} "
-          f"{'snap/bfft':>9} {'W':>4} {'first s':>7} {'compile s':>9} {'calls':>5} {'ok':>6} "
-          f"{'median err px':>13}")
-    configs = [(int(s), d.strip()) for s in args.sizes.split(",") for d in args.dtypes.split(",")]
+          f"{'snap/bfft':>9} {'W':>4} {'sym':>3} {'first s':>7} {'compile s':>9} {'calls':>5} "
+          f"{'ok':>6} {'median err px':>13}")
+    passes = [None if v.strip() == "auto" else int(v) for v in args.symmetric_passes.split(",")]
+    configs = [(int(s), d.strip(), n) for s in args.sizes.split(",")
+               for d in args.dtypes.split(",") for n in passes]
     measured: dict[tuple[int, str], float] = {}  # per-snapshot seconds
     reduced = False
-    for k, (size, dtype) in enumerate(configs):
+    for k, (size, dtype, n_sym) in enumerate(configs):
         batch = args.batch
         if args.time_limit > 0:
             # predict from the same dtype at another size (∝ S²), else from another dtype
@@ -164,12 +172,13 @@ def main(argv=None) -> None:
             share = (args.time_limit - (time.perf_counter() - start)) / (len(configs) - k)
             batch = _fitting_batch(args.batch, per, share - 12.0)  # compile + FFT ≈ 12 s
             reduced |= batch < args.batch
-        r = bench(images, truth, size, dtype, batch, args.repeats, args.budget)
+        r = bench(images, truth, size, dtype, batch, args.repeats, args.budget,
+                  symmetric_passes=n_sym)
         per = r["t"] / r["batch"]
         measured[(size, dtype)] = per
         print(f"{r['size']:>4} {r['dtype']:8} {r['t']:8.2f} {1 / per:8.2f} "
               f"{r['fft'] * 1e3:8.3f} {per / r['fft']:9.1f} {per / r['bfft']:9.2f} "
-              f"{r['window']:4d} {r['first']:7.2f} "
+              f"{r['window']:4d} {r['passes']:>3} {r['first']:7.2f} "
               f"{r['compile']:9.1f} {r['n']:>5} {r['ok']:>3}/{r['batch']:<2} "
               f"{r['err']:13.1e}", flush=True)
     if reduced:

@@ -67,7 +67,8 @@ class EstimatorConfig(eqx.Module):
         frequencies (angle, period) and a centre.
     symmetric_passes : passes that re-measure only the centre on the snapshot apodised by the
         point-symmetric mask placed at the current centre (removes the bias of asymmetric
-        content: the corner finder, ID gaps).
+        content: the corner finder, ID gaps). None: :func:`symmetric_pass_count` — one when
+        the snapshot spans at least 12 periods, else two (each costs a full-size FFT).
     border_margin : modules excluded along the code border (the ID row and its mirror).
     blur_margin : pixels added to the border margins (the PSF spreads the ID row by a few px).
     id_margin : extra modules excluded on the ID-row side only, in the frequency passes.
@@ -105,7 +106,7 @@ class EstimatorConfig(eqx.Module):
     diagonals: bool = eqx.field(static=True, default=True)
     iterations: int = eqx.field(static=True, default=1)  # ≥ 1
     passes: int = eqx.field(static=True, default=2)
-    symmetric_passes: int = eqx.field(static=True, default=2)
+    symmetric_passes: int | None = eqx.field(static=True, default=None)
     border_margin: float = eqx.field(static=True, default=1.0)
     blur_margin: float = eqx.field(static=True, default=2.0)
     id_margin: float = eqx.field(static=True, default=2.0)
@@ -297,14 +298,39 @@ def crop_size(size: int, pixel_period: float, config: EstimatorConfig) -> int:
     return int(min(size, _fft_size(need)))
 
 
+_FEW_PERIODS = 12
+"""Snapshots spanning fewer periods (S/λ) get a second symmetric pass by default."""
+
+
+def symmetric_pass_count(size: int, pixel_period: float | None, config: EstimatorConfig) -> int:
+    """Symmetric passes for snapshots of ``size`` px and periods up to ``pixel_period`` px
+    (None: unknown) — ``config.symmetric_passes`` when set. Each pass places the symmetric mask
+    at the previous centre, and its centre error is a small fraction of that placement error.
+    Where the snapshot spans ≥ 12 periods the frequency passes' centre is within ≈ 1e-4 px
+    and one pass leaves ≤ 2e-7 px on ideal images (8 px periods, S = 256; 2e-5 px std at 4 px,
+    S = 128, the pixel sampling's limit); with fewer (a partly seen code) their centre is far
+    off, and one pass leaves 3e-4 px at S/λ = 4 where two leave 7e-5 px: two passes then, and
+    when the period is unknown."""
+    if config.symmetric_passes is not None:
+        return int(config.symmetric_passes)
+    if pixel_period is None:
+        return 2
+    return 1 if size / float(pixel_period) >= _FEW_PERIODS else 2
+
+
 def with_band_window(config: EstimatorConfig, size: int, pixel_period: float
                      ) -> EstimatorConfig:
-    """``config`` with ``band_window`` set for snapshots of ``size`` px and periods down to
-    ``pixel_period`` px (unchanged if already set): for callers that run the estimator inside
-    their own ``jit``, where the rough period is traced and cannot size the windows."""
-    if config.band_window is not None:
-        return config
-    return dataclasses.replace(config, band_window=crop_size(size, pixel_period, config))
+    """``config`` with the static choices that depend on the period fixed for snapshots of
+    ``size`` px and periods of about ``pixel_period`` px: ``band_window`` (the spectral
+    windows, sized for periods down to it) and ``symmetric_passes``; fields already set are
+    kept. For callers that run the estimator inside their own ``jit``, where the rough period
+    is traced and cannot size them."""
+    changes = {}
+    if config.band_window is None:
+        changes["band_window"] = crop_size(size, pixel_period, config)
+    if config.symmetric_passes is None:
+        changes["symmetric_passes"] = symmetric_pass_count(size, pixel_period, config)
+    return dataclasses.replace(config, **changes) if changes else config
 
 
 def _peak_offset(l_m, l_0, l_p):
@@ -386,7 +412,7 @@ def _search_size(crop: int, config: EstimatorConfig) -> int:
 
 
 def _estimate_one(snapshot, rough, pixel_period, sign, n_modules: int, config: EstimatorConfig,
-                  crop: int):
+                  crop: int, symmetric_passes: int):
     dtype = snapshot.dtype
     s = snapshot.shape[0]
     half_s = s // 2
@@ -553,7 +579,7 @@ def _estimate_one(snapshot, rough, pixel_period, sign, n_modules: int, config: E
     for _ in range(config.passes):  # static, short: unrolled (faster than a loop under vmap)
         carry = hann_pass(carry[:-1])
     cx, cy, theta, period, ks, ku, kv, residual, band_power = carry
-    for _ in range(config.symmetric_passes):
+    for _ in range(symmetric_passes):
         cx, cy = symmetric_pass((cx, cy))
 
     theta_u = jnp.arctan2(ku[1], ku[0])
@@ -593,16 +619,32 @@ def _estimate_one(snapshot, rough, pixel_period, sign, n_modules: int, config: E
 
 
 @eqx.filter_jit
-def _estimate_batch(snapshots, rough, pixel_period, sign, n_modules, config, crop=None):
+def _estimate_batch(snapshots, rough, pixel_period, sign, n_modules, config, crop=None,
+                    symmetric_passes=None):
     """The batched core (jit): ``crop`` None means ``config.band_window``, else S (exact at any
-    period, and slow: inside a caller's ``jit`` set ``band_window`` from :func:`crop_size`)."""
+    period, and slow: inside a caller's ``jit`` set ``band_window`` from :func:`crop_size`);
+    ``symmetric_passes`` None means ``config.symmetric_passes``, else 2."""
     if crop is None:
         crop = _static_crop(snapshots.shape[-1], None, config)
-    fn = lambda a: _estimate_one(*a, n_modules, config, crop)
+    if symmetric_passes is None:
+        symmetric_passes = symmetric_pass_count(snapshots.shape[-1], None, config)
+    fn = lambda a: _estimate_one(*a, n_modules, config, crop, symmetric_passes)
     # vmapped chunks of 8, in sequence: a chunk's full-size arrays stay in cache (≈ 1.4× faster
     # on a CPU than one vmap over 64 snapshots of 256²)
     return jax.lax.map(fn, (snapshots, rough, pixel_period, sign),
                        batch_size=min(_CHUNK, snapshots.shape[0]))
+
+
+def _concrete_periods(pixel_period) -> np.ndarray | None:
+    """The batch's finite positive periods (px), or None when they are traced or none is."""
+    if pixel_period is None:
+        return None
+    try:
+        periods = np.asarray(pixel_period, dtype=float)
+    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
+        return None
+    finite = periods[np.isfinite(periods) & (periods > 0)]
+    return finite if finite.size else None
 
 
 def _static_crop(size: int, pixel_period, config: EstimatorConfig) -> int:
@@ -610,14 +652,8 @@ def _static_crop(size: int, pixel_period, config: EstimatorConfig) -> int:
     (inside a user's ``jit``: give ``EstimatorConfig(band_window=...)`` to keep it small)."""
     if config.band_window is not None:
         return crop_size(size, 1.0, config)
-    if pixel_period is None:
-        return size
-    try:
-        periods = np.asarray(pixel_period, dtype=float)
-    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
-        return size
-    finite = periods[np.isfinite(periods) & (periods > 0)]
-    return crop_size(size, float(finite.min()), config) if finite.size else size
+    periods = _concrete_periods(pixel_period)
+    return size if periods is None else crop_size(size, float(periods.min()), config)
 
 
 def estimate(
@@ -638,8 +674,10 @@ def estimate(
         within about a quarter period, its angle within about 10°.
     pixel_period : rough lattice period (px), within about 20 %; 4 px … S/4 px. When it is a
         concrete array, its smallest value sizes the spectral windows (:func:`crop_size`; one
-        compilation per window size); when it is traced (``estimate`` called inside ``jit``),
-        the windows are the whole spectrum (S) unless ``config.band_window`` is set.
+        compilation per window size) and its largest sets the symmetric passes
+        (:func:`symmetric_pass_count`); when it is traced (``estimate`` called inside ``jit``),
+        the windows are the whole spectrum (S) and the passes two, unless ``config`` sets them
+        (:func:`with_band_window`).
     n_modules : N (static).
     polarity : "bright", "dark", or a per-element sign (+1 bright, −1 dark).
     config : static :class:`EstimatorConfig`.
@@ -659,6 +697,9 @@ def estimate(
     b = batch.shape[0]
     dtype = batch.dtype
     crop = _static_crop(batch.shape[-1], pixel_period, config)
+    periods = _concrete_periods(pixel_period)
+    n_symmetric = symmetric_pass_count(batch.shape[-1],
+                                       None if periods is None else float(periods.max()), config)
 
     def field(v):
         return jnp.broadcast_to(jnp.asarray(v, dtype), (b,))
@@ -669,5 +710,5 @@ def estimate(
             raise ValueError(f"polarity must be 'bright' or 'dark', got {polarity!r}")
         polarity = 1.0 if polarity == "bright" else -1.0
     out = _estimate_batch(batch, rough_b, field(pixel_period), field(polarity), int(n_modules),
-                          config, crop)
+                          config, crop, n_symmetric)
     return jax.tree_util.tree_map(lambda a: a[0], out) if single else out
