@@ -177,3 +177,35 @@ def test_input_validation():
     with pytest.raises(ValueError, match="polarity"):
         estimate(np.zeros((16, 16)), Pose(8.0, 8.0, 0.0), 4.0, polarity="grey")
     assert hpjax.EstimatorConfig is EstimatorConfig
+
+
+def test_symmetric_pass_count_follows_periods_per_snapshot():
+    """One symmetric pass where the snapshot spans ≥ 12 periods, two below or when the period
+    is unknown; an explicit count is kept, and ``with_band_window`` fixes it for a jit."""
+    from hpjax.estimate import with_band_window
+    from hpjax.estimate._phase import symmetric_pass_count
+
+    auto = EstimatorConfig()
+    assert symmetric_pass_count(256, 8.0, auto) == 1  # 32 periods
+    assert symmetric_pass_count(128, 32.0, auto) == 2  # 4 periods: a partly seen code
+    assert symmetric_pass_count(256, None, auto) == 2
+    assert symmetric_pass_count(256, 8.0, EstimatorConfig(symmetric_passes=2)) == 2
+    fixed = with_band_window(auto, 256, 8.0)
+    assert fixed.symmetric_passes == 1 and fixed.band_window is not None
+    assert with_band_window(EstimatorConfig(symmetric_passes=0), 256, 8.0).symmetric_passes == 0
+
+
+def test_patch_symmetric_mask_reaches_into_the_background():
+    """``layout="patch"``: a negative ``symmetric_side_border`` moves the symmetric mask's 50 %
+    edge out by that many modules on all four sides; the frequency passes' mask stays."""
+    from hpjax.estimate._phase import periodic_area_weight
+
+    n = 9
+    edge = jnp.asarray([n / 2])
+    zero = jnp.zeros(1)
+    for border, expect in ((0.0, n / 2), (-0.5, n / 2 + 0.5)):
+        cfg = EstimatorConfig(layout="patch", symmetric_side_border=border)
+        for u, v in ((jnp.asarray([expect]), zero), (zero, jnp.asarray([-expect]))):
+            assert float(periodic_area_weight(u, v, n, cfg, symmetric=True)[0]) == \
+                pytest.approx(0.5, abs=1e-6)
+        assert float(periodic_area_weight(edge, zero, n, cfg)[0]) == pytest.approx(0.5, abs=1e-6)
