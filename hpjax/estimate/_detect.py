@@ -22,7 +22,9 @@ from ._finders import (
 from ._marker import Marker
 from ._phase import OK, STATUS_NAMES, EstimatorConfig, estimate
 
-SNAPSHOT_SIZES = (64, 128, 256, 512, 1024)
+SNAPSHOT_SIZES = (64, 96, 128, 192, 256, 384, 512, 768, 1024)
+"""Snapshot sides (px) detect and the Tracker pick from: powers of two and 1.5× them (fast
+FFT sizes), so a code never gets a snapshot of more than 1.5× its rotated side."""
 REDUCTIONS = (3, 2)  # point-sampling factors of the fast finder search, tried in turn
 MIN_REDUCED_SIDE = 384  # px: smallest reduced image side worth a reduced search
 MIN_SAMPLES_PER_MODULE = 2.25  # reduced px per module for a trusted reduced search
