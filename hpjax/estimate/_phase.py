@@ -17,6 +17,7 @@ and differentiable with respect to the snapshot pixels.
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import equinox as eqx
 import jax
@@ -46,6 +47,12 @@ _CHUNK = 8
 # smallest spectral window (bins): at large periods the grid of S/W px must still sample the
 # snapshot's disc edge finely
 _MIN_CROP = 32
+
+# Gauss–Newton steps of a plane fit: from the rough lattice (first frequency pass), and from
+# a previous pass's frequencies (later passes: one step gives the same poses to 2 digits on
+# ideal 4…12 px and noisy 8 px sets as three)
+_FIRST_STEPS = 3
+_LATER_STEPS = 1
 
 # lattice components used: k = m·k_u + n·k_v
 _COMPONENTS = ((1, 0), (0, 1), (1, 1), (1, -1))
@@ -503,12 +510,13 @@ def _estimate_one(snapshot, rough, pixel_period, sign, n_modules: int, config: E
         filtered = vals * gy[:, None] * gx[None, :]
         return filtered, carrier, jnp.sum((filtered * jnp.conj(vals)).real)
 
-    def fit_all(spec, ks, weight_mask):
+    def fit_all(spec, ks, weight_mask, steps=3):
         """Band-pass around every component at once, and fit each phase plane: refined
         frequencies (rad/px), phases at the origin, weights, rms residuals, band powers."""
         filtered, carriers, band = jax.vmap(lambda k: bandpass(spec, k))(ks)
         bases = jnp.fft.ifft2(filtered)
-        beta, gamma, sw, rms = jax.vmap(_plane_fit, in_axes=(0, 0, None, None, None))(
+        fit = functools.partial(_plane_fit, steps=steps)
+        beta, gamma, sw, rms = jax.vmap(fit, in_axes=(0, 0, None, None, None))(
             bases, ks - carriers, grid, weight_mask, s)
         return ks + beta, gamma, sw, rms, band
 
@@ -539,12 +547,12 @@ def _estimate_one(snapshot, rough, pixel_period, sign, n_modules: int, config: E
         basis = jnp.linalg.solve((coeff * w[:, None]).T @ coeff, (coeff * w[:, None]).T @ kmat)
         return centre, basis[0], basis[1]
 
-    def hann_pass(carry):
+    def hann_pass(carry, steps):
         cx, cy, theta, period, ks, ku, kv, residual = carry
         weight_mask = mask_for(cx, cy, theta, period, xc2, yc2)
         for _ in range(config.iterations - 1):  # static, short: unrolled
             ks = fit_all(spectrum, ks, weight_mask)[0]
-        ks, gammas, weights, rms, band = fit_all(spectrum, ks, weight_mask)
+        ks, gammas, weights, rms, band = fit_all(spectrum, ks, weight_mask, steps)
         centre, ku, kv = solve_pose(ks, gammas, weights, cx, cy)
         theta = jnp.arctan2(ku[1] - kv[0], ku[0] + kv[1])
         period = 4 * jnp.pi / (jnp.linalg.norm(ku) + jnp.linalg.norm(kv))
@@ -568,7 +576,7 @@ def _estimate_one(snapshot, rough, pixel_period, sign, n_modules: int, config: E
         # band-pass's leakage beyond the mask.
         blurred = mask_for(cx, cy, theta, period, xc2, yc2, symmetric=True, blur_px=1 / sigma_f)
         fit_weight = blurred / (blurred**2 + 0.5)
-        k_fit, gammas, weights, _, _ = fit_all(sym_spectrum, ks, fit_weight)
+        k_fit, gammas, weights, _, _ = fit_all(sym_spectrum, ks, fit_weight, _LATER_STEPS)
         # planes re-expressed with the fixed frequencies, at the current centre
         gammas = gammas + (k_fit - ks) @ jnp.stack([cx, cy])
         centre, _, _ = solve_pose(ks, gammas, weights, cx, cy)
@@ -576,8 +584,10 @@ def _estimate_one(snapshot, rough, pixel_period, sign, n_modules: int, config: E
 
     carry = (rough.x, rough.y, rough.theta, jnp.asarray(pixel_period, dtype), ks, ku, kv,
              jnp.zeros((), dtype), jnp.zeros((), dtype))
+    first = True
     for _ in range(config.passes):  # static, short: unrolled (faster than a loop under vmap)
-        carry = hann_pass(carry[:-1])
+        carry = hann_pass(carry[:-1], _FIRST_STEPS if first else _LATER_STEPS)
+        first = False
     cx, cy, theta, period, ks, ku, kv, residual, band_power = carry
     for _ in range(symmetric_passes):
         cx, cy = symmetric_pass((cx, cy))
