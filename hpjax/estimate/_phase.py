@@ -67,8 +67,8 @@ class EstimatorConfig(eqx.Module):
         keeps the lever arm for the angle) or "hann".
     bandwidth : σ of the Gaussian band-pass, as a fraction of the fundamental frequency |k|.
     diagonals : also use the diagonal peaks k_u ± k_v (≈ 1.2× instead of 1.4× the CRLB).
-    iterations : band-pass re-centring iterations per pass (each fits the planes by three
-        Gauss–Newton steps).
+    iterations : band-pass re-centring iterations per pass (each fits the planes by
+        Gauss–Newton steps: three, and one for the last fit of every pass after the first).
     passes : passes with a Hann window and fit weights masked to the periodic area (the first
         placed from the rough pose, later ones from the previous pass); they give the lattice
         frequencies (angle, period) and a centre.
