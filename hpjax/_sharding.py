@@ -30,7 +30,6 @@ but is tested here on one host only.
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import math
 from collections.abc import Callable, Sequence
@@ -256,7 +255,7 @@ def estimate_sharded(snapshots, rough, pixel_period, *, n_modules: int = 33,
     """
     from ._pose import Pose
     from .estimate import EstimatorConfig
-    from .estimate._phase import symmetric_pass_count, with_band_window
+    from .estimate._phase import config_for_periods
 
     config = EstimatorConfig() if config is None else config
     snaps = snapshots if isinstance(snapshots, (np.ndarray, jax.Array)) else np.asarray(snapshots)
@@ -275,15 +274,7 @@ def estimate_sharded(snapshots, rough, pixel_period, *, n_modules: int = 33,
 
     inputs = (snaps, Pose(field(rough.x), field(rough.y), field(rough.theta)),
               field(pixel_period), field(polarity))
-    # the mapped estimator sees traced periods: fix its period-dependent choices here, as
-    # ``estimate`` does (windows from the smallest period, symmetric passes from the largest)
-    periods = np.asarray(inputs[2], float)
-    periods = periods[np.isfinite(periods) & (periods > 0)]
-    if periods.size:
-        size = snaps.shape[-1]
-        if config.symmetric_passes is None:
-            config = dataclasses.replace(config, symmetric_passes=symmetric_pass_count(
-                size, float(periods.max()), config))
-        config = with_band_window(config, size, float(periods.min()))
+    # the mapped estimator sees traced periods: fix its period-dependent choices here
+    config = config_for_periods(config, snaps.shape[-1], np.asarray(inputs[2], float))
     return sharded_map(_estimate_one(int(n_modules), config), inputs, devices=devices,
                        mesh=mesh, chunk=chunk, block=block, spmd=spmd)

@@ -40,7 +40,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int, Shaped
 
 from ._pose import Pose, wrap_angle
-from .estimate._detect import SNAPSHOT_SIZES, detect
+from .estimate._detect import detect, standard_snapshot_size
 from .estimate._marker import Marker
 from .estimate._phase import OK as _ESTIMATE_OK
 from .estimate._phase import EstimatorConfig, _estimate_batch, with_band_window
@@ -306,11 +306,7 @@ def track_run(spec: TrackSpec, state: TrackState,
 def _snapshot_for(marker: Marker) -> int:
     """The snapshot size ``detect`` picks for a code of this size (rotated, a module of margin)."""
     module = marker.period / marker.pixel_size / 2
-    side = (marker.n_modules + 2) * module * math.sqrt(2)
-    for s in SNAPSHOT_SIZES:
-        if s >= side:
-            return s
-    return SNAPSHOT_SIZES[-1]
+    return standard_snapshot_size((marker.n_modules + 2) * module * math.sqrt(2))
 
 
 def _pixel_period(marker: Marker) -> float:

@@ -50,13 +50,17 @@ def as_gray_image(image) -> np.ndarray:
     return np.asarray(arr, dtype=np.float64)  # no copy for float64 input
 
 
-def snapshot_size_for(code: CoarseCode) -> int:
-    """Smallest standard snapshot size holding the rotated code and a module of margin."""
-    side = (code.n_modules + 2) * code.module * math.sqrt(2)
+def standard_snapshot_size(side: float) -> int:
+    """Smallest of :data:`SNAPSHOT_SIZES` ≥ ``side`` (px), else the largest."""
     for s in SNAPSHOT_SIZES:
         if s >= side:
             return s
     return SNAPSHOT_SIZES[-1]
+
+
+def snapshot_size_for(code: CoarseCode) -> int:
+    """Smallest standard snapshot size holding the rotated code and a module of margin."""
+    return standard_snapshot_size((code.n_modules + 2) * code.module * math.sqrt(2))
 
 
 def extract_snapshot(image: np.ndarray, cx: float, cy: float, size: int, out=None):

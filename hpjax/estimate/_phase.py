@@ -657,6 +657,20 @@ def _concrete_periods(pixel_period) -> np.ndarray | None:
     return finite if finite.size else None
 
 
+def config_for_periods(config: EstimatorConfig, size: int, pixel_period) -> EstimatorConfig:
+    """``config`` with ``band_window`` and ``symmetric_passes`` fixed from a batch's concrete
+    periods as :func:`estimate` chooses them (the smallest period sizes the windows, the largest
+    sets the passes), for a caller that maps the estimator over traced periods; unchanged when
+    the periods are traced too."""
+    periods = _concrete_periods(pixel_period)
+    if periods is None:
+        return config
+    if config.symmetric_passes is None:
+        config = dataclasses.replace(config, symmetric_passes=symmetric_pass_count(
+            size, float(periods.max()), config))
+    return with_band_window(config, size, float(periods.min()))
+
+
 def _static_crop(size: int, pixel_period, config: EstimatorConfig) -> int:
     """The crop size for the smallest period of the batch, or S when the periods are traced
     (inside a user's ``jit``: give ``EstimatorConfig(band_window=...)`` to keep it small)."""
