@@ -31,7 +31,7 @@ from jaxtyping import Array, Float
 from ._pose import Pose
 from .layout import HPCode
 from .render._camera import Camera
-from .render._optics import scene_coverage, window_half_width
+from .render._optics import elements_per_pixel, scene_coverage, window_reach
 
 POSE_NAMES = ("x", "y", "theta")
 NUISANCE = ("background", "contrast", "psf_sigma")
@@ -44,20 +44,21 @@ CHUNK_BUDGET = 1 << 22
 # ------------------------------------------------------------------------------------------
 # forward model shared with refine
 # ------------------------------------------------------------------------------------------
-def chunk_size(n_pix: int, order: int, hs, n_tangents: int = 1) -> int:
+def chunk_size(n_pix: int, order: int, codes, reaches, n_tangents: int = 1,
+               batch: int = 1) -> int:
     """Pixels per chunk of :func:`noise_free_image` so one chunk stays under ``CHUNK_BUDGET``.
 
-    ``n_tangents`` is the number of forward-mode tangents carried along (``jacfwd``), which
-    multiplies the memory of every intermediate.
+    ``n_tangents`` is the number of forward-mode tangents carried along (``jacfwd``);
+    ``batch`` the number of images evaluated at once (``vmap``), which multiplies every
+    intermediate.
     """
-    k = max((2 * h + 1 if h is not None else 40) for h in hs)
-    per_pixel = (k * k + order * order * (k + 1) * 2) * (1 + n_tangents)
+    per_pixel = elements_per_pixel(codes, reaches, order, n_tangents) * batch
     n_chunks = max(1, math.ceil(n_pix * per_pixel / CHUNK_BUDGET))
     return int(max(1, math.ceil(n_pix / n_chunks)))
 
 
 def noise_free_image(codes, poses, shape, *, pixel_size, psf_sigma, background, contrast, sign,
-                     quadrature: int, hs, chunk: int | None = None, saturation=None):
+                     quadrature: int, reaches, chunk: int | None = None, saturation=None):
     """Noise-free signal (DN) of a scene of codes on a ``shape`` image: the renderer's model.
 
     ``background + sign·contrast·coverage``, clipped at ``saturation`` (DN, the full well) when
@@ -70,14 +71,14 @@ def noise_free_image(codes, poses, shape, *, pixel_size, psf_sigma, background, 
     pixel_size : physical units per px. psf_sigma : px. background, contrast : DN.
     sign : +1 (bright dots) or −1 (dark dots).
     quadrature : Gauss–Legendre order of the pixel-aperture integral, static.
-    hs : per code, the module-window half width (static int) or None (whole grid); see
-        :func:`hpjax.render._optics.window_half_width`.
+    reaches : per code, the PSF's reach in modules (static float) or None (whole grid); see
+        :func:`hpjax.render._optics.window_reach`.
     """
     shape = (int(shape[0]), int(shape[1]))
     if chunk is None:
-        chunk = chunk_size(shape[0] * shape[1], quadrature, hs)
+        chunk = chunk_size(shape[0] * shape[1], quadrature, codes, reaches)
     cov = scene_coverage(tuple(codes), list(poses), pixel_size, psf_sigma, shape, quadrature,
-                         tuple(hs), int(chunk))
+                         tuple(reaches), int(chunk))
     signal = background + sign * contrast * cov
     if saturation is not None:
         signal = jnp.minimum(signal, saturation)
@@ -217,7 +218,7 @@ def _as_scene(code, pose):
     return tuple(codes), poses
 
 
-def _jacobian_one(codes, poses, geometry, shape, sign, quadrature, nuisance, hs):
+def _jacobian_one(codes, poses, geometry, shape, sign, quadrature, nuisance, reaches):
     """Noise-free image μ (flat) and its Jacobian for one scalar scene.
 
     The Jacobian is (pixels × parameters) with the parameters (x, y, θ of code 0, pixel_size,
@@ -235,7 +236,7 @@ def _jacobian_one(codes, poses, geometry, shape, sign, quadrature, nuisance, hs)
         head += [p.x, p.y, p.theta]
     phi0 = jnp.stack([jnp.asarray(v, dtype) for v in head])
     n_tan = phi0.shape[0]
-    chunk = chunk_size(shape[0] * shape[1], quadrature, hs, n_tan)
+    chunk = chunk_size(shape[0] * shape[1], quadrature, codes, reaches, n_tan)
 
     def mean(phi):
         values = dict(geometry)
@@ -247,7 +248,7 @@ def _jacobian_one(codes, poses, geometry, shape, sign, quadrature, nuisance, hs)
         img = noise_free_image(
             codes, new, shape, pixel_size=phi[3], psf_sigma=values["psf_sigma"],
             background=values["background"], contrast=values["contrast"], sign=sign,
-            quadrature=quadrature, hs=hs, chunk=chunk, saturation=values["saturation"])
+            quadrature=quadrature, reaches=reaches, chunk=chunk, saturation=values["saturation"])
         return img.reshape(-1)
 
     mu, jvp_fn = jax.linearize(mean, phi0)
@@ -338,7 +339,7 @@ def crlb(
     if not 0 <= which < len(codes):
         raise ValueError(f"which = {which} is not a code index of a {len(codes)}-code scene")
     noise = resolve_noise(camera, noise)
-    hs = tuple(window_half_width(c, camera.pixel_size, camera.psf_sigma) for c in codes)
+    reaches = tuple(window_reach(c, camera.pixel_size, camera.psf_sigma) for c in codes)
     def scene_names(first):
         out = tuple(f"{n}[{first}]" for n in POSE_NAMES) + ("pixel_size",) + nuisance
         for k in [k for k in range(len(codes)) if k != first]:
@@ -355,7 +356,7 @@ def crlb(
         pixel_size=camera.pixel_size, psf_sigma=camera.psf_sigma, background=camera.background,
         contrast=camera.contrast,
         saturation=None if camera.full_well is None else camera.full_well / camera.gain)
-    static = (tuple(camera.shape), camera.sign, camera.quadrature, nuisance, hs)
+    static = (tuple(camera.shape), camera.sign, camera.quadrature, nuisance, reaches)
     if ndims == {0}:
         # arrays, not Python floats: filter_jit would make floats static (a compile per pose)
         poses = [Pose(*(jnp.asarray(f) for f in (p.x, p.y, p.theta))) for p in poses]

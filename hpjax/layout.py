@@ -122,6 +122,12 @@ class HPCode:
         """N×N bool grid, True = dot-coloured module, indexed [row, col] (read-only)."""
         return _grid(self.n_modules, self.marker_id)
 
+    def grid_factors(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """1-D (row, column) bool masks whose outer product is :attr:`modules`, or None when
+        the grid is not separable (an HP code's finders and ID bits). The renderer sums a
+        separable grid's blurred modules as a product of two 1-D sums."""
+        return None
+
     @property
     def n_periods(self) -> int:
         """Dots per side, (N+1)/2 (17 for N = 33)."""
@@ -301,6 +307,11 @@ class DotPatch(HPCode):
     def modules(self) -> np.ndarray:
         """N×N bool grid, True at (even row, even column), indexed [row, col] (read-only)."""
         return _dot_grid(self.n_modules)
+
+    def grid_factors(self) -> tuple[np.ndarray, np.ndarray]:
+        """(even rows, even columns): the dot grid is their outer product."""
+        even = np.arange(self.n_modules) % 2 == 0
+        return even, even
 
     @property
     def id_bits(self) -> int:

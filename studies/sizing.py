@@ -11,8 +11,10 @@ angle, each image rendered once (hpjax renderer) and measured twice by :func:`hp
 The pipeline is one ``jit`` per P: ``lax.map`` (``batch_size`` images at a time, so memory stays
 bounded) over render → noise → estimate. The CRLB (:func:`hpjax.crlb`, read noise 650 DN + the
 1/12 DN² rounding, background, contrast and pixel size unknown) is averaged over ``n_crlb`` of the
-poses. A maximum-likelihood fit (Gauss–Newton against the same renderer, see :func:`ml_fit`) refines
-the noisy estimates of the first ``n_refine`` poses at the counts ``refine_periods``.
+poses. At the counts ``refine_periods``, a maximum-likelihood fit (Levenberg–Marquardt against the
+same renderer, see :func:`ml_fit`) refines the noisy estimates of its own sample of ``n_refine``
+poses (400: a std from 100 poses is known to ± 7 %, too loose to tell 1.0 from 1.1 × the bound;
+from 400, ± 3.5 %), each image measured by the estimator and then refined.
 
 **Layout.** An HP code has N = 2P − 1 modules and needs N ≥ 17 for its three finders, so P = 5
 and 7 cannot be HP codes. The sweep therefore uses, at every P, a finder-less P×P dot patch
@@ -87,7 +89,7 @@ class Config:
     rough_xy: float = 0.1
     rough_theta: float = 2e-3
     n_crlb: int = 4
-    n_refine: int = 100
+    n_refine: int = 400
     refine_periods: tuple[int, ...] = (5, 9, 17, 31)
     batch_size: int = 10
     seed: int = 0
@@ -121,11 +123,12 @@ class Config:
                 f"{self.background:g} DN")
 
 
-def poses(cfg: Config, p: int, key):
-    """Truth and rough poses (snapshot px, rad), (n_poses,) each, for count ``p``."""
+def poses(cfg: Config, p: int, key, n: int | None = None):
+    """Truth and rough poses (snapshot px, rad), (n,) each (default ``n_poses``), for count
+    ``p``."""
     s = cfg.snapshot(p)
     k = jax.random.split(key, 4)
-    n = cfg.n_poses
+    n = cfg.n_poses if n is None else int(n)
     x = s / 2 + jax.random.uniform(k[0], (n,), minval=-1.0, maxval=1.0)
     y = s / 2 + jax.random.uniform(k[1], (n,), minval=-1.0, maxval=1.0)
     th = jax.random.uniform(k[2], (n,), minval=-math.pi, maxval=math.pi)
@@ -177,9 +180,10 @@ def _angle(d):
     return np.angle(np.exp(1j * np.asarray(d)))
 
 
-REFINE_TOL = 1e-3
-"""rtol = atol of the ML refinement (:func:`hpjax.refine_batch`): its last steps are then
-≲ 1e-3 px, ≪ the bound (≥ 0.016 px here), in 3–4 LM steps from P = 17 (≈ 7 at P = 5)."""
+REFINE_TOL = 3e-3
+"""rtol = atol of the ML refinement (:func:`hpjax.refine_batch`): 3 LM steps at P = 31, 3–4 at
+P = 17, 4–6 at P = 5 (40 poses); the poses differ from a 1e-3 fit by ≤ 5e-4 px at P = 5 and
+≤ 1.3e-4 px at P = 17, under 0.5 % of the bound (0.097 and 0.029 px)."""
 
 
 def ml_fit(image, start, cfg: Config, p: int):
@@ -202,18 +206,24 @@ def ml_fit(image, start, cfg: Config, p: int):
 
 @functools.lru_cache(maxsize=64)
 def _refiner(cfg: Config, p: int):
-    """jit(lax.map(render the noisy image → :func:`ml_fit`)) for count ``p``: the same noisy
-    images as the sweep (same keys), 4 fits vmapped per step."""
+    """jit(lax.map(render the noisy image → estimate → :func:`ml_fit`)) for count ``p``:
+    (truth, rough, keys) → the estimate's and the refined (x, y, θ) and the refinement status,
+    4 images vmapped per step."""
     code = DotPatch(2 * p - 1, cfg.pixel_period)
     _, noisy = cfg.cameras(p)
 
     def one(args):
-        truth, start, key = args
-        return ml_fit(hpjax.render(code, truth, noisy, key=key), start, cfg, p)
+        truth, rough, key = args
+        img = hpjax.render(code, truth, noisy, key=key)
+        e = hpjax.estimate(img, rough, cfg.pixel_period, n_modules=code.n_modules,
+                           config=patch_estimator(code.n_modules))
+        start = (e.pose.x, e.pose.y, e.pose.theta, cfg.pixel_period / e.pixel_period)
+        fit, status = ml_fit(img, start, cfg, p)
+        return jnp.stack([e.pose.x, e.pose.y, e.pose.theta]), fit, status
 
     @jax.jit
-    def run_all(truth, start, keys):
-        return jax.lax.map(one, (truth, start, keys), batch_size=min(cfg.batch_size, 4))
+    def run_all(truth, rough, keys):
+        return jax.lax.map(one, (truth, rough, keys), batch_size=min(cfg.batch_size, 4))
 
     return run_all
 
@@ -224,9 +234,10 @@ class Results:
     periods: np.ndarray  # (P,)
     err_perfect: np.ndarray  # (P, n_poses, 3) px, px, rad
     err_noisy: np.ndarray  # (P, n_poses, 3)
-    err_refined: np.ndarray  # (P, n_refine, 3)
+    err_refined: np.ndarray  # (P, n_refine, 3) ML refinement, its own poses
+    err_start: np.ndarray  # (P, n_refine, 3) the estimator on those images (the fits' start)
     ok_noisy: np.ndarray  # (P, n_poses) estimator status ok
-    refine_ok: np.ndarray  # (P, n_refine) converged: last Gauss–Newton step < 0.05 CRLB
+    refine_ok: np.ndarray  # (P, n_refine) LM converged (status 0)
     crlb: np.ndarray  # (P, 3) mean bound over n_crlb poses: x, y (px), θ (rad)
     times: dict  # seconds: sweep, crlb, refine, total
 
@@ -250,6 +261,7 @@ def run(config: Config, progress: bool = True, devices=None) -> Results:
     ep = np.empty((P, cfg.n_poses, 3))
     en = np.empty((P, cfg.n_poses, 3))
     er = np.full((P, cfg.n_refine, 3), np.nan)
+    es = np.full((P, cfg.n_refine, 3), np.nan)
     okn = np.empty((P, cfg.n_poses), bool)
     rok = np.zeros((P, cfg.n_refine), bool)
     bounds = np.empty((P, 3))
@@ -280,20 +292,21 @@ def run(config: Config, progress: bool = True, devices=None) -> Results:
 
             if cfg.n_refine and p in cfg.refine_periods:
                 t = _time.perf_counter()
-                m = cfg.n_refine
-                pn = np.asarray(pn)
-                start = (jnp.asarray(pn[:m, 0]), jnp.asarray(pn[:m, 1]), jnp.asarray(pn[:m, 2]),
-                         jnp.asarray(cfg.pixel_period / np.asarray(period_n)[:m]))
-                tsub = hpjax.Pose(truth.x[:m], truth.y[:m], truth.theta[:m])
-                fit, status = _refiner(cfg, p)(tsub, start, keys[:m])
-                d = np.asarray(fit) - tr[:m]
-                d[:, 2] = _angle(d[:, 2])
-                er[i] = d
+                # its own sample (keys derived from the sweep's, which stay as they were)
+                truth_r, rough_r = poses(cfg, p, jax.random.fold_in(kp, 1), cfg.n_refine)
+                keys_r = jax.random.split(jax.random.fold_in(kn, 1), cfg.n_refine)
+                est, fit, status = _refiner(cfg, p)(truth_r, rough_r, keys_r)
+                tr = np.stack([np.asarray(truth_r.x), np.asarray(truth_r.y),
+                               np.asarray(truth_r.theta)], axis=-1)
+                for out, e in ((er, fit), (es, est)):
+                    d = np.asarray(e) - tr
+                    d[:, 2] = _angle(d[:, 2])
+                    out[i] = d
                 rok[i] = np.asarray(status) == 0  # LM converged
                 t_ref += _time.perf_counter() - t
             bar.update(1)
     return Results(config=cfg, periods=np.asarray(cfg.periods), err_perfect=ep, err_noisy=en,
-                   err_refined=er, ok_noisy=okn, refine_ok=rok, crlb=bounds,
+                   err_refined=er, err_start=es, ok_noisy=okn, refine_ok=rok, crlb=bounds,
                    times=dict(sweep=t_sweep, crlb=t_crlb, refine=t_ref,
                               total=_time.perf_counter() - t0))
 
@@ -316,8 +329,10 @@ def table(results: Results) -> list[dict]:
             ("perfect", r.err_perfect[i], np.ones(cfg.n_poses, bool), r.crlb[i] * quant),
             ("noisy", r.err_noisy[i], r.ok_noisy[i], r.crlb[i]),
             ("refined", r.err_refined[i], r.refine_ok[i], r.crlb[i]),
+            ("noisy, refined poses", r.err_start[i], r.refine_ok[i], r.crlb[i]),
         ):
-            if cond == "refined" and not (cfg.n_refine and int(p) in cfg.refine_periods):
+            if cond.startswith(("refined", "noisy, ")) and not (
+                    cfg.n_refine and int(p) in cfg.refine_periods):
                 continue
             sd = _std(e)
             row = dict(periods=int(p), n_modules=2 * int(p) - 1, snapshot_px=cfg.snapshot(int(p)),
@@ -360,7 +375,7 @@ def plot(results: Results, path: str | Path) -> Path:
         return np.array([row[name] for row in rows if row["condition"] == cond])
 
     labels = dict(perfect="perfect (noise-free)", noisy="noisy: phase estimator",
-                  refined="noisy: + ML refinement")
+                  refined=f"noisy: + ML refinement ({cfg.n_refine} other poses)")
     for k, (name, unit) in enumerate((("xy", "px"), ("theta", "rad"))):
         a = ax[k]
         for cond, style in (("perfect", "o-"), ("noisy", "s-"), ("refined", "^")):
@@ -380,6 +395,8 @@ def plot(results: Results, path: str | Path) -> Path:
         a.grid(True, which="both", lw=0.3)
         a.legend(fontsize=8)
     text = cfg.condition() + f"; {cfg.n_poses} poses per count"
+    if cfg.n_refine:
+        text += f" (ML refinement: {cfg.n_refine} poses of its own)"
     cut = text.find("; noisy")
     fig.suptitle(text[:cut] + "\n" + text[cut + 2:], fontsize=8)
     fig.tight_layout()
@@ -389,8 +406,9 @@ def plot(results: Results, path: str | Path) -> Path:
 
 
 def summary_lines(results: Results) -> list[str]:
+    n_ref = results.config.n_refine
     out = [f"{'P':>3} {'perfect x,y (px)':>20} {'θ (rad)':>9} | noisy/CRLB x y θ | "
-           "refined/CRLB x y θ"]
+           f"on the {n_ref} refined poses: noisy, refined/CRLB x y θ"]
     rows = table(results)
     for p in results.periods:
         pr = {row["condition"]: row for row in rows if row["periods"] == p}
@@ -398,8 +416,9 @@ def summary_lines(results: Results) -> list[str]:
         line = (f"{p:3d} {f['std_x_px']:9.2e} {f['std_y_px']:9.2e} {f['std_theta_rad']:9.2e} | "
                 f"{n['ratio_x']:4.2f} {n['ratio_y']:4.2f} {n['ratio_theta']:4.2f}")
         if "refined" in pr:
-            g = pr["refined"]
-            line += f"    | {g['ratio_x']:4.2f} {g['ratio_y']:4.2f} {g['ratio_theta']:4.2f}"
+            g, e = pr["refined"], pr["noisy, refined poses"]
+            line += (f"    | {e['ratio_x']:4.2f} {e['ratio_y']:4.2f} {e['ratio_theta']:4.2f}, "
+                     f"{g['ratio_x']:4.2f} {g['ratio_y']:4.2f} {g['ratio_theta']:4.2f}")
         out.append(line)
     t = results.times
     out.append(f"wall time {t['total']:.0f} s (sweep {t['sweep']:.0f} s, CRLB {t['crlb']:.0f} s, "

@@ -176,7 +176,7 @@ def test_grid_code_matches_renderer():
     grid = _GridCode(17, 6.0, jnp.asarray(code.modules, float))
     pose = hpjax.Pose(jnp.asarray(40.3), jnp.asarray(39.6), jnp.asarray(0.1))
     ours = noise_free_image((grid,), (pose,), SHAPE, pixel_size=1.0, psf_sigma=1.0,
-                            background=0.2, contrast=0.6, sign=1.0, quadrature=4, hs=(None,))
+                            background=0.2, contrast=0.6, sign=1.0, quadrature=4, reaches=(None,))
     ref = hpjax.render(code, pose, CAM)
     np.testing.assert_allclose(ours, ref, rtol=0, atol=1e-12)
 

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from hpjax import Camera, HPCode, Pose, render
+from hpjax import Camera, DotPatch, HPCode, Pose, render
 from hpjax.render import _optics
 
 CODE = HPCode(17, period=6.0)
@@ -73,8 +73,8 @@ def test_fidelity_default_quadrature(sigma):
 
 @pytest.mark.parametrize("sigma", [0.5, 2.0])
 def test_local_window_equals_whole_grid(sigma):
-    h = _optics.window_half_width(CODE, 1.0, sigma)
-    assert h is not None and 2 * h + 1 < CODE.n_modules
+    reach = _optics.window_reach(CODE, 1.0, sigma)
+    assert reach is not None and _optics.window_edges(CODE, reach) < CODE.n_modules
     rows, cols = np.mgrid[0:64, 0:64]
     px = jnp.asarray(cols.ravel(), jnp.float64)
     py = jnp.asarray(rows.ravel(), jnp.float64)
@@ -83,9 +83,61 @@ def test_local_window_equals_whole_grid(sigma):
         lambda p, hw: _optics.code_coverage(CODE, p, 1.0, sigma, px, py, 4, hw),
         static_argnums=1,
     )
-    local, whole = cov(pose, h), cov(pose, None)
+    local, whole = cov(pose, reach), cov(pose, None)
     assert float(jnp.abs(local - whole).max()) <= 1e-9
     assert float(whole.max()) > 0.9  # the pixels do see the dots
+
+
+class _DensePatch(DotPatch):
+    """A dot patch summed as a general grid (no grid factors): the reference for the
+    separable path."""
+
+    def grid_factors(self):
+        return None
+
+
+def _kernel_jacobian(code, sigma, q0, order=3):
+    """Coverage of ``code`` on a 40×40 pixel grid as a function of (x, y, θ, pixel size, σ,
+    pixel-centre shift), and its forward-mode Jacobian at ``q0``."""
+    rows, cols = np.mgrid[0:40, 0:40]
+    px = jnp.asarray(cols.ravel(), jnp.float64)
+    py = jnp.asarray(rows.ravel(), jnp.float64)
+    reach = _optics.window_reach(code, 1.0, sigma)
+
+    def f(q):
+        return _optics.code_coverage(code, _pose(q[0], q[1], q[2]), q[3], q[4], px + q[5], py,
+                                     order, reach)
+
+    return f, jax.jit(jax.jacfwd(f))(q0)
+
+
+@pytest.mark.parametrize("code", [DotPatch(9, 5.0), CODE_B], ids=["patch", "hp-code"])
+def test_kernel_derivatives_in_closed_form(code):
+    """The kernel's closed-form JVPs (pose, pixel size, σ, pixel centres) match central
+    differences, and so do their own derivatives (the CRLB's gradient differentiates them)."""
+    q0 = jnp.asarray([19.6, 20.3, 0.4, 1.0, 1.1, 0.0])
+    f, jac = _kernel_jacobian(code, 1.1, q0)
+    steps = np.array([1e-5, 1e-5, 1e-6, 1e-6, 1e-5, 1e-5])
+    for j, h in enumerate(steps):
+        e = jnp.zeros(6).at[j].set(h)
+        fd = (f(q0 + e) - f(q0 - e)) / (2 * h)
+        assert float(jnp.abs(jac[:, j] - fd).max()) <= 1e-5 * float(jnp.abs(fd).max()) + 1e-9, j
+    # second order: ∂/∂θ of Σ (∂cov/∂x)², against a central difference of the Jacobian
+    g = jax.grad(lambda q: jnp.sum(jax.jacfwd(f)(q)[:, 0] ** 2))(q0)[2]
+    e = jnp.zeros(6).at[2].set(1e-5)
+    fd = (jnp.sum(jax.jacfwd(f)(q0 + e)[:, 0] ** 2)
+          - jnp.sum(jax.jacfwd(f)(q0 - e)[:, 0] ** 2)) / 2e-5
+    assert abs(float(g - fd)) <= 1e-5 * abs(float(fd))
+
+
+def test_separable_patch_equals_general_grid():
+    """A dot patch's product of 1-D sums equals the general k×k sum: values and Jacobian."""
+    q0 = jnp.asarray([19.6, 20.3, -2.2, 1.0, 1.0, 0.0])
+    patch, dense = DotPatch(13, 5.0), _DensePatch(13, 5.0)
+    assert patch.grid_factors() is not None and dense.grid_factors() is None
+    (f_sep, j_sep), (f_gen, j_gen) = (_kernel_jacobian(c, 1.0, q0) for c in (patch, dense))
+    assert float(jnp.abs(f_sep(q0) - f_gen(q0)).max()) <= 1e-14
+    assert float(jnp.abs(j_sep - j_gen).max()) <= 1e-12 * float(jnp.abs(j_gen).max())
 
 
 def test_render_window_equals_whole_grid_path():
@@ -337,7 +389,7 @@ def test_vmap_equals_loop_in_one_compilation():
         loop = np.stack([np.asarray(render(CODE, Pose(float(x), float(y), float(t)), cam))
                          for x, y, t in zip(xs, ys, ths, strict=True)])
     assert len(compiled) == 1
-    assert np.abs(np.asarray(batch) - loop).max() <= 1e-12
+    assert np.abs(np.asarray(batch) - loop).max() / 300.0 <= 1e-14  # rounding: ~30 ulps
     batched = render(CODE, poses, cam)  # Pose fields of shape (B,)
     assert batched.shape == (64, 40, 44)
     # the batched path splits the pixels into smaller chunks (memory): a few ulps apart

@@ -179,13 +179,14 @@ def test_sizing_full(tmp_path):
     for p in (q for q in periods if (q, "refined") in row):
         g = row[p, "refined"]
         assert max(_f(g[f"ratio_{ax}"]) for ax in ("x", "y", "theta")) <= 1.5, p
-    # the targets (1.4× / 1.8× at every count, refinement 1.1×): not all met yet
+    # the targets: the estimator within 1.4× (x, y) and 1.8× (θ) of the bound at every
+    # count, the refinement within 1.1× (measured ≤ 1.32 / 1.29 and 0.98–1.05, 400 poses)
     missed = [(p, c, ax, round(_f(row[p, c][f"ratio_{ax}"]), 2)) for (p, c) in row
-              if c != "perfect" for ax in ("x", "y", "theta")
+              if c in ("noisy", "refined") for ax in ("x", "y", "theta")
               if _f(row[p, c][f"ratio_{ax}"]) > (1.1 if c == "refined" else
                                                   1.8 if ax == "theta" else 1.4)]
-    if missed:
-        pytest.xfail(f"efficiency targets missed (count, condition, axis, ratio): {missed}")
+    assert not missed, f"efficiency targets missed (count, condition, axis, ratio): {missed}"
+    assert all(int(row[p, "refined"]["n"]) >= 400 for p in periods if (p, "refined") in row)
 
 
 # -- design optimisation notebook ------------------------------------------------------------

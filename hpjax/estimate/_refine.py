@@ -36,7 +36,7 @@ from .._pose import Pose, wrap_angle
 from ..bounds import chunk_size, pixel_variance
 from ..layout import HPCode
 from ..render._camera import Camera
-from ..render._optics import TAIL_SIGMAS, code_coverage, window_half_width
+from ..render._optics import TAIL_SIGMAS, code_coverage, window_reach
 from ._marker import STATUS_OK, Marker
 
 REFINE_STATUS = ("converged", "max-steps", "non-finite", "moved-too-far", "border", "failed",
@@ -83,7 +83,7 @@ class _Config(eqx.Module):
     n_modules: int = eqx.field(static=True)
     period: float = eqx.field(static=True)
     crop: tuple[int, int] = eqx.field(static=True)
-    hs: tuple = eqx.field(static=True)
+    reach: float | None = eqx.field(static=True)
     chunk: int = eqx.field(static=True)
     quadrature: int = eqx.field(static=True)
     fit_psf: bool = eqx.field(static=True)
@@ -137,11 +137,11 @@ def _coverage_at(code, pose, pixel_size, psf_sigma, px, py, cfg: _Config):
     n_chunks = -(-n // ch)
     if n_chunks == 1:
         return code_coverage(code, pose, pixel_size, psf_sigma, px, py, cfg.quadrature,
-                             cfg.hs[0])
+                             cfg.reach)
     pad = n_chunks * ch - n
     xy = (jnp.pad(px, (0, pad)).reshape(n_chunks, ch), jnp.pad(py, (0, pad)).reshape(n_chunks, ch))
     out = jax.lax.map(lambda a: code_coverage(code, pose, pixel_size, psf_sigma, a[0], a[1],
-                                              cfg.quadrature, cfg.hs[0]), xy)
+                                              cfg.quadrature, cfg.reach), xy)
     return out.reshape(-1)[:n]
 
 
@@ -431,14 +431,15 @@ def refine_batch(
                       "sums the whole module grid at every pixel (slow, memory-hungry); build "
                       "the Camera outside jit or pass pixel_size_hint= and psf_sigma_hint=",
                       stacklevel=2)
-        hs, n_near = (None,), rows * cols
+        reach, n_near = None, rows * cols
     else:
         sigma_cap = SIGMA_HEADROOM * sigma0 if fit_psf else sigma0
-        hs = (window_half_width(code, 1.05 * s_hi, sigma_cap),)
+        reach = window_reach(code, 1.05 * s_hi, sigma_cap)
         n_near = _near_count(code.size, s_lo / 1.05, sigma_cap, (rows, cols))
     n_par = 7 if fit_psf else 6
-    cfg = _Config(n_modules=code.n_modules, period=code.period, crop=(rows, cols), hs=hs,
-                  chunk=chunk_size(n_near, camera.quadrature, hs, (n_par + 1) * batch),
+    cfg = _Config(n_modules=code.n_modules, period=code.period, crop=(rows, cols), reach=reach,
+                  chunk=chunk_size(n_near, camera.quadrature, (code,), (reach,), n_par + 1,
+                                   batch),
                   quadrature=camera.quadrature, fit_psf=bool(fit_psf),
                   max_steps=int(max_steps), rtol=rtol, atol=atol, n_near=n_near, std=bool(std))
     res = _core(images, poses0, s0, masks, camera, code, cfg)
@@ -606,7 +607,7 @@ def refine(
         crop = (min(size, rows), min(size, cols))
         s_max = 1.05 * max(float(markers[i].pixel_size) for i in idx)
         s_min = min(float(markers[i].pixel_size) for i in idx) / 1.05
-        hs = (window_half_width(code, s_max, sigma_cap),)
+        reach = window_reach(code, s_max, sigma_cap)
         n_near = _near_count(code.size, s_min, sigma_cap, crop)
 
         fit, offsets = [], []
@@ -654,8 +655,8 @@ def refine(
         pad = list(range(n)) + [0] * (b - n)
         n_par = 7 if fit_psf else 6
         cfg = _Config(
-            n_modules=n_modules, period=period, crop=crop, hs=hs,
-            chunk=chunk_size(n_near, camera.quadrature, hs, (n_par + 1) * b),
+            n_modules=n_modules, period=period, crop=crop, reach=reach,
+            chunk=chunk_size(n_near, camera.quadrature, (code,), (reach,), n_par + 1, b),
             quadrature=camera.quadrature, fit_psf=bool(fit_psf),
             max_steps=int(max_steps), rtol=rtol, atol=atol, n_near=n_near)
         mks = [markers[fit[j]] for j in pad]

@@ -2,8 +2,12 @@
 
 A square module convolved with an isotropic Gaussian separates, in the code axes (u, v), into a
 product of erf differences, so the blurred coverage at a point is ``Σ M[r, c]·B_r(v)·A_c(u)``
-over the few modules near it (DESIGN §4). The pixel aperture (a 1 px box) is integrated by
-Gauss–Legendre quadrature of the smooth blurred field.
+over the modules near it (DESIGN §4); for a separable grid (:meth:`HPCode.grid_factors`, a dot
+patch) the double sum is a product of two single sums. Each sum is written over module edges,
+½ Σ_j (M_{j−1} − M_j)·erf(z_j), so each edge's erf is evaluated once, and only at the edges
+within the PSF's reach (beyond, erf = ∓1 to within 1e-10). The derivatives are in closed form
+(custom JVPs). The pixel aperture (a 1 px box) is integrated by Gauss–Legendre quadrature of
+the smooth blurred field.
 """
 
 from __future__ import annotations
@@ -26,79 +30,177 @@ def gauss_legendre(order: int) -> tuple[np.ndarray, np.ndarray]:
     return x / 2, w / 2
 
 
-def window_half_width(code: HPCode, pixel_size, psf_sigma) -> int | None:
-    """Half width h (modules) of the window of modules that can reach a pixel, or None.
+def window_reach(code: HPCode, pixel_size, psf_sigma) -> float | None:
+    """Reach R (modules) of the PSF around a pixel centre, or None for the whole grid.
 
-    A quadrature node lies within 0.75 px of its pixel centre (√2·½ px at most) and the cell
-    of a pixel centre's module is in the window, so h modules on either side of it reach
-    ``TAIL_SIGMAS``·σ + 0.75 px beyond any node. None when pixel size or σ are traced (unknown
-    at trace time): the whole grid is used then.
+    A quadrature node lies within 0.75 px of its pixel centre (√2·½ px at most), so every module
+    edge that one of its nodes sees before the erf saturates (``TAIL_SIGMAS``·σ) lies within
+    R = (``TAIL_SIGMAS``·σ + 0.75 px)/module of the centre. None when the pixel size or σ are
+    traced (unknown at trace time) or when the window of :func:`window_edges` edges would span
+    the grid anyway: the whole grid is used then.
     """
     try:
         s = float(np.asarray(pixel_size))
         sigma = float(np.asarray(psf_sigma))
     except Exception:
         return None
-    m_px = code.module_size / s
-    h = math.ceil((TAIL_SIGMAS * sigma + 0.75) / m_px)
-    return None if 2 * h + 1 >= code.n_modules + 2 else h
+    reach = (TAIL_SIGMAS * sigma + 0.75) / (code.module_size / s)
+    return None if math.floor(2 * reach) + 1 >= code.n_modules + 1 else reach
 
 
-def _axis_weights(a, edges, sigma_m):
-    """Blurred 1-D coverage of unit cells [e_k, e_k+1] at positions a: (..., K)."""
-    e = jax.scipy.special.erf((edges - a[..., None]) / (jnp.sqrt(2.0).astype(a.dtype) * sigma_m))
-    return 0.5 * (e[..., 1:] - e[..., :-1])
+def window_edges(code: HPCode, reach: float | None) -> int:
+    """Module edges per axis the kernel evaluates at each pixel: ⌊2R⌋ + 1 (all edges within
+    R of the pixel centre), or the grid's N + 1 for ``reach`` None."""
+    return code.n_modules + 1 if reach is None else math.floor(2 * reach) + 1
 
 
-def code_coverage(code: HPCode, pose, pixel_size, psf_sigma, px, py, order: int, h: int | None):
+def elements_per_pixel(codes, reaches, order: int, n_tangents: int = 0) -> int:
+    """Size (array elements) of the kernel's largest intermediates per pixel, with
+    ``n_tangents`` forward-mode tangents: what chunked evaluation budgets memory by."""
+    m = max(window_edges(c, r) for c, r in zip(codes, reaches, strict=True))
+    q = order * order
+    return (m + 1) ** 2 + 6 * q * (m + 1) + 4 * q * n_tangents
+
+
+def _edges(a, lo, m: int, sigma_m):
+    """erf and its derivatives at the m module edges lo + j of each pixel's window, for nodes
+    ``a`` (modules): three (..., m) arrays.
+
+    E_j = erf(z_j), z_j = (lo + j − a)/(√2 σ); ∂E_j/∂a = −2 g_j/(√2 σ) and ∂E_j/∂σ = −2 z_j g_j/σ
+    with g = exp(−z²)/√π (σ in modules).
+    """
+    dtype = a.dtype
+    root2s = jnp.sqrt(jnp.asarray(2.0, dtype)) * sigma_m
+    edges = lo.astype(dtype)[:, None] + jnp.arange(m, dtype=dtype)[None, :]
+    z = (edges[:, None, :] - a[..., None]) / root2s
+    g = jnp.exp(-z * z) * jnp.asarray(2 / math.sqrt(math.pi), dtype)
+    return jax.scipy.special.erf(z), -g / root2s, -(z * g) / sigma_m
+
+
+def _edge_sum(e, d, const):
+    """½ Σ_j d_j·e_j + const over the last axis of ``e`` (P, Q, m); d (P, m), const (P,)."""
+    return 0.5 * jnp.einsum("psj,pj->ps", e, d) + const[:, None]
+
+
+@jax.custom_jvp
+def _separable_nodes(a, b, sigma_m, lo_a, lo_b, da, db, ca, cb):
+    """Σ M[r, c]·B_r(b)·A_c(a) at nodes a, b (P, Q) (modules) for M = outer(f_b, f_a), as
+    (Σ_c f_a,c·A_c)(Σ_r f_b,r·B_r). Each 1-D sum is ½ Σ_j d_j·erf(z_j) + c over the m edges
+    from ``lo`` (P,) within reach, with d_j = f_{j−1} − f_j (P, m) and c (P,) = ½(the cell
+    before the first edge + the cell after the last): the edges beyond reach have erf = ∓1."""
+    m = da.shape[-1]
+    sa = _edge_sum(_edges(a, lo_a, m, sigma_m)[0], da, ca)
+    sb = _edge_sum(_edges(b, lo_b, m, sigma_m)[0], db, cb)
+    return sa * sb
+
+
+@_separable_nodes.defjvp
+def _separable_nodes_jvp(primals, tangents):
+    a, b, sigma_m, lo_a, lo_b, da, db, ca, cb = primals
+    ta, tb, tsigma = tangents[:3]  # the grid is not a differentiable input
+    m = da.shape[-1]
+    ea, ea_a, ea_s = _edges(a, lo_a, m, sigma_m)
+    eb, eb_b, eb_s = _edges(b, lo_b, m, sigma_m)
+    zero = jnp.zeros_like(ca)
+    sa, sa_a, sa_s = _edge_sum(ea, da, ca), _edge_sum(ea_a, da, zero), _edge_sum(ea_s, da, zero)
+    sb, sb_b, sb_s = _edge_sum(eb, db, cb), _edge_sum(eb_b, db, zero), _edge_sum(eb_s, db, zero)
+    return sa * sb, (sa_a * sb) * ta + (sa * sb_b) * tb + (sa_s * sb + sa * sb_s) * tsigma
+
+
+def _row_sums(ea, dc, cc):
+    """Per node and window row r: ½ Σ_j dc[r, j]·ea_j + cc[r] → (P, Q, m + 1)."""
+    return 0.5 * jnp.einsum("prj,psj->psr", dc, ea) + cc[:, None, :]
+
+
+def _over_rows(rows, eb):
+    """½ Σ_i (rows_i − rows_{i+1})·eb_i + ½(rows_0 + rows_m): the sum over the window rows."""
+    return (0.5 * jnp.sum((rows[..., :-1] - rows[..., 1:]) * eb, axis=-1)
+            + 0.5 * (rows[..., 0] + rows[..., -1]))
+
+
+@jax.custom_jvp
+def _grid_nodes(a, b, sigma_m, lo_a, lo_b, dc, cc):
+    """Σ M[r, c]·B_r(b)·A_c(a) at nodes a, b (P, Q) (modules) over each pixel's window: the
+    m edges from ``lo_a``/``lo_b`` (P,) along each axis; ``dc`` (P, m + 1, m) and ``cc``
+    (P, m + 1) are the column-edge weights and constants (as in :func:`_separable_nodes`) of
+    the m + 1 window rows lo_b − 1 … lo_b + m − 1."""
+    m = dc.shape[-1]
+    rows = _row_sums(_edges(a, lo_a, m, sigma_m)[0], dc, cc)
+    return _over_rows(rows, _edges(b, lo_b, m, sigma_m)[0])
+
+
+@_grid_nodes.defjvp
+def _grid_nodes_jvp(primals, tangents):
+    a, b, sigma_m, lo_a, lo_b, dc, cc = primals
+    ta, tb, tsigma = tangents[:3]  # the grid is not a differentiable input
+    m = dc.shape[-1]
+    ea, ea_a, ea_s = _edges(a, lo_a, m, sigma_m)
+    eb, eb_b, eb_s = _edges(b, lo_b, m, sigma_m)
+    zero = jnp.zeros_like(cc)
+    rows, rows_a, rows_s = _row_sums(ea, dc, cc), _row_sums(ea_a, dc, zero), _row_sums(ea_s, dc,
+                                                                                      zero)
+    diff = rows[..., :-1] - rows[..., 1:]
+    out = _over_rows(rows, eb)
+    g_a = _over_rows(rows_a, eb)
+    g_b = 0.5 * jnp.sum(diff * eb_b, axis=-1)
+    g_s = _over_rows(rows_s, eb) + 0.5 * jnp.sum(diff * eb_s, axis=-1)
+    return out, g_a * ta + g_b * tb + g_s * tsigma
+
+
+def code_coverage(code: HPCode, pose, pixel_size, psf_sigma, px, py, order: int,
+                  reach: float | None):
     """Pixel-integrated, PSF-blurred coverage (0…1) of one code at pixel centres (px, py).
 
     ``px, py`` are flat arrays (px) of the same shape; ``pose`` a scalar :class:`Pose`;
-    ``pixel_size`` in the code's units per px; ``psf_sigma`` in px.
+    ``pixel_size`` in the code's units per px; ``psf_sigma`` in px; ``reach`` from
+    :func:`window_reach` (static). Differentiable in pose, pixel size, σ and the pixel centres,
+    with the erf sums' derivatives in closed form (a forward-mode tangent costs a few
+    multiplies per node, not a pass over the module edges); not in the module grid.
     """
     dtype = px.dtype
     n = code.n_modules
-    grid = jnp.asarray(code.modules, dtype)
     scale = pixel_size / code.module_size  # modules per px
     sigma_m = psf_sigma * scale
     c, s = jnp.cos(pose.theta), jnp.sin(pose.theta)
     dx, dy = px - pose.x, py - pose.y
-    # module coordinates: cell [k, k+1] is column/row k
+    # module coordinates: cell [k, k+1] is column/row k, edge k is at k
     a0 = (c * dx + s * dy) * scale + n / 2
     b0 = (-s * dx + c * dy) * scale + n / 2
     t, w = gauss_legendre(order)
-    tx = np.repeat(t, order)  # node offsets inside the pixel (px), x fastest within y
-    ty = np.tile(t, order)
+    tx = jnp.asarray(np.repeat(t, order), dtype)  # node offsets in the pixel (px), x fastest
+    ty = jnp.asarray(np.tile(t, order), dtype)
     wq = jnp.asarray(np.repeat(w, order) * np.tile(w, order), dtype)
-    tx = jnp.asarray(tx, dtype)
-    ty = jnp.asarray(ty, dtype)
-    da = (c * tx + s * ty) * scale
-    db = (-s * tx + c * ty) * scale
-    a = a0[:, None] + da[None, :]
-    b = b0[:, None] + db[None, :]
-    if h is None:  # whole grid
-        k = n
-        col0 = jnp.zeros(px.shape, jnp.int32)
-        row0 = col0
-        local = jnp.broadcast_to(grid, (px.shape[0], n, n))
+    a = a0[:, None] + ((c * tx + s * ty) * scale)[None, :]
+    b = b0[:, None] + ((-s * tx + c * ty) * scale)[None, :]
+    m = window_edges(code, reach)
+    pad = m + 1  # cell i of the grid is entry i + pad of a padded axis
+    if reach is None:  # whole grid: edges 0 … N
+        col0 = row0 = jnp.zeros(px.shape, jnp.int32)
+    else:  # the first edge within reach, clipped where the code is out of reach anyway
+        col0 = jnp.clip(jnp.ceil(a0 - reach).astype(jnp.int32), -m, n)
+        row0 = jnp.clip(jnp.ceil(b0 - reach).astype(jnp.int32), -m, n)
+    factors = code.grid_factors()
+    if factors is not None:  # M = outer(f_r, f_c): Σ M[r, c]·B_r·A_c = (Σ f_r·B_r)(Σ f_c·A_c)
+
+        def weights(f, lo):
+            fp = jnp.pad(jnp.asarray(f, dtype), pad)
+            cells = fp[(lo + pad - 1)[:, None] + jnp.arange(m + 1)[None, :]]  # lo − 1 … lo + m − 1
+            return cells[:, :-1] - cells[:, 1:], 0.5 * (cells[:, 0] + cells[:, -1])
+
+        (da, ca), (db, cb) = weights(factors[1], col0), weights(factors[0], row0)
+        per_node = _separable_nodes(a, b, sigma_m, col0, row0, da, db, ca, cb)
     else:
-        k = 2 * h + 1
-        pad = k + 1
-        padded = jnp.pad(grid, pad)
-        col0 = jnp.clip(jnp.floor(a0).astype(jnp.int32) - h, -pad, n + pad - k)
-        row0 = jnp.clip(jnp.floor(b0).astype(jnp.int32) - h, -pad, n + pad - k)
-        offs = jnp.arange(k)
-        local = padded[(row0 + pad)[:, None, None] + offs[None, :, None],
-                       (col0 + pad)[:, None, None] + offs[None, None, :]]
-    edges = jnp.arange(k + 1, dtype=dtype)
-    wa = _axis_weights(a, (col0.astype(dtype)[:, None] + edges[None, :])[:, None, :], sigma_m)
-    wb = _axis_weights(b, (row0.astype(dtype)[:, None] + edges[None, :])[:, None, :], sigma_m)
-    rows = jnp.einsum("prc,psc->psr", local, wa)
-    per_node = jnp.sum(rows * wb, axis=-1)
+        grid = jnp.pad(jnp.asarray(code.modules, dtype), pad)
+        span = jnp.arange(m + 1)
+        block = grid[(row0 + pad - 1)[:, None, None] + span[None, :, None],
+                     (col0 + pad - 1)[:, None, None] + span[None, None, :]]  # (P, m+1, m+1)
+        dc = block[..., :-1] - block[..., 1:]
+        cc = 0.5 * (block[..., 0] + block[..., -1])
+        per_node = _grid_nodes(a, b, sigma_m, col0, row0, dc, cc)
     return per_node @ wq
 
 
-def scene_coverage(codes, poses, pixel_size, psf_sigma, shape, order, hs, chunk: int):
+def scene_coverage(codes, poses, pixel_size, psf_sigma, shape, order, reaches, chunk: int):
     """Sum of the coverages of several codes over an image of ``shape``, in row chunks."""
     rows, cols = shape
     dtype = jnp.result_type(pixel_size, psf_sigma, *[p.x for p in poses])
@@ -111,8 +213,8 @@ def scene_coverage(codes, poses, pixel_size, psf_sigma, shape, order, hs, chunk:
     def one_chunk(xy):
         x, y = xy
         total = jnp.zeros(x.shape, dtype)
-        for code, pose, h in zip(codes, poses, hs, strict=True):
-            total = total + code_coverage(code, pose, pixel_size, psf_sigma, x, y, order, h)
+        for code, pose, reach in zip(codes, poses, reaches, strict=True):
+            total = total + code_coverage(code, pose, pixel_size, psf_sigma, x, y, order, reach)
         return total
 
     out = jax.lax.map(one_chunk, (px, py))

@@ -12,24 +12,22 @@ import numpy as np
 from .._pose import Pose
 from ..layout import HPCode
 from ._camera import Camera
-from ._optics import scene_coverage, window_half_width
+from ._optics import elements_per_pixel, scene_coverage, window_reach
 from ._sensor import expose
 
 CHUNK_BUDGET = 1 << 21
 """Elements of the largest intermediate per chunk of pixels (bounds memory)."""
 
 
-def _chunk_size(n_pix: int, order: int, hs) -> int:
-    k = max((2 * h + 1 if h is not None else 40) for h in hs)
-    per_pixel = k * k + order * order * (k + 1) * 2
-    c = max(64, CHUNK_BUDGET // per_pixel)
+def _chunk_size(n_pix: int, order: int, codes, reaches) -> int:
+    c = max(64, CHUNK_BUDGET // elements_per_pixel(codes, reaches, order))
     return int(min(c, n_pix))
 
 
 @eqx.filter_jit
-def _render_one(codes, poses, camera, key, hs, chunk):
+def _render_one(codes, poses, camera, key, reaches, chunk):
     cov = scene_coverage(codes, poses, camera.pixel_size, camera.psf_sigma, camera.shape,
-                         camera.quadrature, hs, chunk)
+                         camera.quadrature, reaches, chunk)
     signal = camera.background + camera.sign * camera.contrast * cov
     return expose(signal, camera, key)
 
@@ -76,11 +74,11 @@ def render(
     codes, poses = _as_lists(code, pose)
     # arrays, not Python floats: filter_jit would treat floats as static (one compile per pose)
     poses = [Pose(jnp.asarray(p.x), jnp.asarray(p.y), jnp.asarray(p.theta)) for p in poses]
-    hs = tuple(window_half_width(c, camera.pixel_size, camera.psf_sigma) for c in codes)
-    chunk = _chunk_size(int(np.prod(camera.shape)), camera.quadrature, hs)
+    reaches = tuple(window_reach(c, camera.pixel_size, camera.psf_sigma) for c in codes)
+    chunk = _chunk_size(int(np.prod(camera.shape)), camera.quadrature, codes, reaches)
     batch = {np.ndim(p.x) for p in poses} | {np.ndim(p.y) for p in poses}
     if batch == {0}:
-        return _render_one(codes, poses, camera, key, hs, chunk)
+        return _render_one(codes, poses, camera, key, reaches, chunk)
     if batch != {1}:
         raise ValueError("pose fields must be scalars or 1-D batches of one length")
     size = np.shape(poses[0].x)[0]
@@ -90,7 +88,7 @@ def render(
              for p in poses]
     # vmap multiplies every per-chunk intermediate by the batch size: keep within the budget
     chunk = max(64, chunk // size)
-    return jax.vmap(lambda ps, k: _render_one(codes, ps, camera, k, hs, chunk))(poses, key)
+    return jax.vmap(lambda ps, k: _render_one(codes, ps, camera, k, reaches, chunk))(poses, key)
 
 
 def _is_typed_key(key) -> bool:
