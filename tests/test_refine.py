@@ -142,9 +142,9 @@ def test_two_code_scene_one_compilation():
     cam = hpjax.Camera((72, 128), psf_sigma=1.0, polarity="dark", background=0.8,
                        contrast=0.6)
 
-    def run(poses):
+    def run(poses, ds=1e-3):
         img = hpjax.render(codes, poses, cam)
-        mks = [_marker(p, id=c.marker_id, polarity="dark", dx=0.04 * (-1) ** k)
+        mks = [_marker(p, id=c.marker_id, polarity="dark", dx=0.04 * (-1) ** k, ds=ds)
                for k, (c, p) in enumerate(zip(codes, poses, strict=True))]
         return refine(img, mks, cam)
 
@@ -158,6 +158,9 @@ def test_two_code_scene_one_compilation():
         assert max(abs(ex), abs(ey)) <= 1e-6 and abs(es) <= 1e-7
     assert [m.id for m in out] == [0, 1]
     run([hpjax.Pose(31.9, 36.4, 0.03), hpjax.Pose(95.1, 36.0, -0.06)])  # new image, same sizes
+    assert _TRACES[0] == before + 1
+    # start pixel sizes a little different (as estimated frame by frame): same compilation
+    run([hpjax.Pose(32.0, 36.2, 0.04), hpjax.Pose(95.2, 35.8, -0.07)], ds=1.3e-3)
     assert _TRACES[0] == before + 1
 
 

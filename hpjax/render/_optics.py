@@ -35,16 +35,18 @@ def window_reach(code: HPCode, pixel_size, psf_sigma) -> float | None:
 
     A quadrature node lies within 0.75 px of its pixel centre (√2·½ px at most), so every module
     edge that one of its nodes sees before the erf saturates (``TAIL_SIGMAS``·σ) lies within
-    R = (``TAIL_SIGMAS``·σ + 0.75 px)/module of the centre. None when the pixel size or σ are
-    traced (unknown at trace time) or when the window of :func:`window_edges` edges would span
-    the grid anyway: the whole grid is used then.
+    R = (``TAIL_SIGMAS``·σ + 0.75 px)/module of the centre, rounded up to a quarter module. None
+    when the pixel size or σ are traced (unknown at trace time) or when the window of
+    :func:`window_edges` edges would span the grid anyway: the whole grid is used then.
     """
     try:
         s = float(np.asarray(pixel_size))
         sigma = float(np.asarray(psf_sigma))
     except Exception:
         return None
-    reach = (TAIL_SIGMAS * sigma + 0.75) / (code.module_size / s)
+    # rounded up to a quarter module: the reach is a static (compile-time) value, so nearby
+    # pixel sizes and σ (a refined pixel size per frame) share one compilation
+    reach = math.ceil(4 * (TAIL_SIGMAS * sigma + 0.75) / (code.module_size / s)) / 4
     return None if math.floor(2 * reach) + 1 >= code.n_modules + 1 else reach
 
 
