@@ -140,6 +140,22 @@ def test_separable_patch_equals_general_grid():
     assert float(jnp.abs(j_sep - j_gen).max()) <= 1e-12 * float(jnp.abs(j_gen).max())
 
 
+def test_pixel_aligned_pose_compiled_equals_whole_grid():
+    """A pose that puts window starts exactly on module edges (3 px modules, R = 2.5 modules,
+    a0 − R an integer): the compiled kernel must pick one window per pixel for all its uses
+    (fused multiply-adds once made the weights and the erf edges disagree by a module)."""
+    code = HPCode(33, 6.0, marker_id=3)
+    reach = _optics.window_reach(code, 1.0, 1.0)
+    assert reach == 2.5
+    rows, cols = np.mgrid[140:180, 0:40]
+    px = jnp.asarray(cols.ravel(), jnp.float64)
+    py = jnp.asarray(rows.ravel(), jnp.float64)
+    cov = jax.jit(lambda p, r: _optics.code_coverage(code, p, 1.0, 1.0, px, py, 4, r),
+                  static_argnums=1)
+    pose = _pose(51.0, 160.0, 0.0)
+    assert float(jnp.abs(cov(pose, reach) - cov(pose, None)).max()) <= 1e-9
+
+
 def test_render_window_equals_whole_grid_path():
     """``render`` under a trace of psf_sigma (as under grad) uses the whole grid: same image."""
     pose = _pose(23.7, 24.2, 0.3)

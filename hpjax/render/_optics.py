@@ -168,6 +168,10 @@ def code_coverage(code: HPCode, pose, pixel_size, psf_sigma, px, py, order: int,
     # module coordinates: cell [k, k+1] is column/row k, edge k is at k
     a0 = (c * dx + s * dy) * scale + n / 2
     b0 = (-s * dx + c * dy) * scale + n / 2
+    # one value per pixel for every use: XLA may recompute a0 inside several fusions, rounded
+    # differently (fused multiply-adds), and the window start ⌈a0 − R⌉ — often at an integer
+    # for a pixel-aligned pose — would then differ between the weights' gather and the edges
+    a0, b0 = jax.lax.optimization_barrier((a0, b0))
     t, w = gauss_legendre(order)
     tx = jnp.asarray(np.repeat(t, order), dtype)  # node offsets in the pixel (px), x fastest
     ty = jnp.asarray(np.tile(t, order), dtype)
