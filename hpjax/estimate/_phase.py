@@ -510,7 +510,7 @@ def _estimate_one(snapshot, rough, pixel_period, sign, n_modules: int, config: E
         filtered = vals * gy[:, None] * gx[None, :]
         return filtered, carrier, jnp.sum((filtered * jnp.conj(vals)).real)
 
-    def fit_all(spec, ks, weight_mask, steps=3):
+    def fit_all(spec, ks, weight_mask, steps=_FIRST_STEPS):
         """Band-pass around every component at once, and fit each phase plane: refined
         frequencies (rad/px), phases at the origin, weights, rms residuals, band powers."""
         filtered, carriers, band = jax.vmap(lambda k: bandpass(spec, k))(ks)
@@ -584,10 +584,8 @@ def _estimate_one(snapshot, rough, pixel_period, sign, n_modules: int, config: E
 
     carry = (rough.x, rough.y, rough.theta, jnp.asarray(pixel_period, dtype), ks, ku, kv,
              jnp.zeros((), dtype), jnp.zeros((), dtype))
-    first = True
-    for _ in range(config.passes):  # static, short: unrolled (faster than a loop under vmap)
-        carry = hann_pass(carry[:-1], _FIRST_STEPS if first else _LATER_STEPS)
-        first = False
+    for i in range(config.passes):  # static, short: unrolled (faster than a loop under vmap)
+        carry = hann_pass(carry[:-1], _FIRST_STEPS if i == 0 else _LATER_STEPS)
     cx, cy, theta, period, ks, ku, kv, residual, band_power = carry
     for _ in range(symmetric_passes):
         cx, cy = symmetric_pass((cx, cy))

@@ -79,6 +79,13 @@ def _edges(a, lo, m: int, sigma_m):
     return jax.scipy.special.erf(z), -g / root2s, -(z * g) / sigma_m
 
 
+def _edge_weights(cells):
+    """Cells lo − 1 … lo + m − 1 along the last axis (..., m + 1) → the edge weights
+    d_j = f_{j−1} − f_j of edges lo … lo + m − 1 (..., m) and the constant ½(first + last cell)
+    (...,): the cells beyond the window, whose edges beyond reach have erf = ∓1."""
+    return cells[..., :-1] - cells[..., 1:], 0.5 * (cells[..., 0] + cells[..., -1])
+
+
 def _edge_sum(e, d, const):
     """½ Σ_j d_j·e_j + const over the last axis of ``e`` (P, Q, m); d (P, m), const (P,)."""
     return 0.5 * jnp.einsum("psj,pj->ps", e, d) + const[:, None]
@@ -190,8 +197,7 @@ def code_coverage(code: HPCode, pose, pixel_size, psf_sigma, px, py, order: int,
 
         def weights(f, lo):
             fp = jnp.pad(jnp.asarray(f, dtype), pad)
-            cells = fp[(lo + pad - 1)[:, None] + jnp.arange(m + 1)[None, :]]  # lo − 1 … lo + m − 1
-            return cells[:, :-1] - cells[:, 1:], 0.5 * (cells[:, 0] + cells[:, -1])
+            return _edge_weights(fp[(lo + pad - 1)[:, None] + jnp.arange(m + 1)[None, :]])
 
         (da, ca), (db, cb) = weights(factors[1], col0), weights(factors[0], row0)
         per_node = _separable_nodes(a, b, sigma_m, col0, row0, da, db, ca, cb)
@@ -200,8 +206,7 @@ def code_coverage(code: HPCode, pose, pixel_size, psf_sigma, px, py, order: int,
         span = jnp.arange(m + 1)
         block = grid[(row0 + pad - 1)[:, None, None] + span[None, :, None],
                      (col0 + pad - 1)[:, None, None] + span[None, None, :]]  # (P, m+1, m+1)
-        dc = block[..., :-1] - block[..., 1:]
-        cc = 0.5 * (block[..., 0] + block[..., -1])
+        dc, cc = _edge_weights(block)
         per_node = _grid_nodes(a, b, sigma_m, col0, row0, dc, cc)
     return per_node @ wq
 
