@@ -41,14 +41,14 @@ def ideal():
 
 
 def test_ideal_accuracy(ideal):
-    """Ideal images at the smallest period, 4 px (S = 128): measured ≈ 2e-5 px std (≈ 2e-7 px at
-    8 px, see test_detect); the acceptance bar is 1e-4 px std, 3e-4 px max."""
+    """Ideal images at the smallest period, 4 px (S = 128): measured ≈ 4e-6 px std, 8e-6 px max
+    (≈ 2e-7 px at 8 px, see test_detect); the acceptance bar is 1e-4 px std, 3e-4 px max."""
     code, imgs, rough, truth = ideal
     est = estimate(imgs, rough, np.full(12, 4.0 * 1.04), n_modules=code.n_modules)
     assert np.all(np.asarray(est.status) == 0)
     dx, dy, dth, dp = _errors(est, truth, 4.0)
-    assert np.std(dx) < 5e-5 and np.std(dy) < 5e-5
-    assert np.max(np.abs(dx)) < 1.5e-4 and np.max(np.abs(dy)) < 1.5e-4
+    assert np.std(dx) < 2e-5 and np.std(dy) < 2e-5
+    assert np.max(np.abs(dx)) < 5e-5 and np.max(np.abs(dy)) < 5e-5
     assert np.std(dth) < 1e-6
     assert np.max(np.abs(dp)) < 1.2e-4  # measured 6.9e-5 (a common bias); acceptance 2e-4
 
@@ -56,14 +56,15 @@ def test_ideal_accuracy(ideal):
 @pytest.mark.parametrize("marker_id", [0, 511])
 def test_asymmetric_content_does_not_bias(marker_id):
     """The corner finder and removed ID dots break the code's symmetry: the frequency passes
-    alone are biased by ≈ 1e-4 px (8 px period); the symmetric passes remove that bias."""
+    alone are biased by ≈ 1e-4 px (8 px period); the symmetric passes remove that bias (left:
+    3.2e-7 px max for ID 0, 1.05e-6 px for ID 511, whose ID row reaches the mask's outer tail)."""
     code = HPCode(33, 8.0, marker_id)
     imgs, rough, truth = _batch(code, 4, seed=3, size=256)
     dx, dy, *_ = _errors(estimate(imgs, rough, np.full(4, 8.0), n_modules=33), truth, 8.0)
     one_pass = estimate(imgs, rough, np.full(4, 8.0), n_modules=33,
                         config=EstimatorConfig(symmetric_passes=0))
     dx1, dy1, *_ = _errors(one_pass, truth, 8.0)
-    assert np.max(np.abs(np.r_[dx, dy])) < 1e-6
+    assert np.max(np.abs(np.r_[dx, dy])) < 1.5e-6
     assert np.max(np.abs(np.r_[dx1, dy1])) > 30 * np.max(np.abs(np.r_[dx, dy]))
 
 

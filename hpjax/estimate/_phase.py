@@ -6,9 +6,12 @@ frequencies k_u, k_v; a Gaussian band-pass around each, an inverse FFT and a lea
 fit of the unwrapped phase give the lattice's sub-pixel position and angle. This implementation
 also uses the two diagonal peaks k_u ± k_v, refines each peak frequency from its phase plane and
 re-centres the band-pass on it (a band-pass centred exactly on the peak leaves the phase of a
-real local amplitude undistorted), weights the fit by the field power, and restricts it to a
-mask of the periodic area that is point-symmetric about the code centre, placed in a second pass
-from the first pass's pose (phase distortions of a symmetric scene are odd and cancel).
+real local amplitude undistorted) and weights the fit by the field power. The centre then comes
+from the snapshot apodised by a mask of the periodic area that is point-symmetric about the code
+centre, placed from the frequency passes' pose: the Fourier transform of a real scene that is
+point-symmetric about c is e^(−i k·c) times a real function at every frequency k, so the phases
+of the masked snapshot's transform at the lattice frequencies give c without any bias from the
+asymmetric content (corner finder, ID) or from the band-pass.
 
 Everything here is pure, static-shaped JAX: ``estimate`` is jit-compiled, vmapped over a batch
 and differentiable with respect to the snapshot pixels.
@@ -70,12 +73,16 @@ class EstimatorConfig(eqx.Module):
     iterations : band-pass re-centring iterations per pass (each fits the planes by
         Gauss–Newton steps: three, and one for the last fit of every pass after the first).
     passes : passes with a Hann window and fit weights masked to the periodic area (the first
-        placed from the rough pose, later ones from the previous pass); they give the lattice
-        frequencies (angle, period) and a centre.
-    symmetric_passes : passes that re-measure only the centre on the snapshot apodised by the
-        point-symmetric mask placed at the current centre (removes the bias of asymmetric
-        content: the corner finder, ID gaps). None: :func:`symmetric_pass_count` — one when
-        the snapshot spans at least 12 periods, else two (each costs a full-size FFT).
+        placed from the rough pose, later ones from the previous pass; of several, the first
+        fits the two fundamentals alone); they give the lattice frequencies (angle, period)
+        and a centre.
+    symmetric_passes : passes that re-measure only the centre, from the phases of the
+        snapshot's Fourier transform at the lattice frequencies (fixed by the frequency passes)
+        after apodisation by the point-symmetric mask placed at the current centre (removes the
+        bias of asymmetric content: the corner finder, ID gaps). None:
+        :func:`symmetric_pass_count` — one when the snapshot spans at least 12 periods, else
+        two (each costs the mask on the full snapshot and a matrix product, S²·2P multiply-adds
+        for P lattice components).
     border_margin : modules excluded along the code border (the ID row and its mirror).
     blur_margin : pixels added to the border margins (the PSF spreads the ID row by a few px).
     id_margin : extra modules excluded on the ID-row side only, in the frequency passes.
@@ -84,6 +91,9 @@ class EstimatorConfig(eqx.Module):
     symmetric_border, symmetric_corner, symmetric_taper : the same for the symmetric passes'
         mask (None: as above). Its edges are smooth (C³), so its pixel samples keep the mask's
         symmetry; its border (with ``blur_margin``) keeps the ID row and its mirror out.
+    symmetric_corner_blur : pixels added to the symmetric mask's corner margins (the PSF
+        spreads the finders' edges into the mask's taper: without it, 2e-5 px std of the
+        centre at 4 px periods and σ_PSF = 1 px; with 1 px, 4e-6 px).
     symmetric_side_border : border (modules) of the symmetric mask at the two sides that carry
         no ID (None: ``symmetric_border``). At 0 the mask ends at the code's edge (a negative
         border reaches into the background: ≈ 2 % less noise on isolated codes, but a neighbouring
@@ -121,13 +131,14 @@ class EstimatorConfig(eqx.Module):
     taper: float = eqx.field(static=True, default=1.0)
     symmetric_border: float | None = eqx.field(static=True, default=1.5)
     symmetric_corner: float | None = eqx.field(static=True, default=0.0)
+    symmetric_corner_blur: float = eqx.field(static=True, default=1.0)
     symmetric_taper: float | None = eqx.field(static=True, default=1.0)
     symmetric_side_border: float | None = eqx.field(static=True, default=0.0)
     symmetric_mask: str = eqx.field(static=True, default="all")
     slope_corners: str = eqx.field(static=True, default="finders")
     layout: str = eqx.field(static=True, default="hp")
     band_window: int | None = eqx.field(static=True, default=None)
-    crop_sigmas: float = eqx.field(static=True, default=3.5)
+    crop_sigmas: float = eqx.field(static=True, default=3.0)
     search_radius: float = eqx.field(static=True, default=0.25)
     min_peak: float = eqx.field(static=True, default=1e-3)
     max_residual: float = eqx.field(static=True, default=1.0)
@@ -181,7 +192,7 @@ def _smooth_step(t):
 
 
 def periodic_area_weight(u, v, n_modules: int, config: EstimatorConfig, symmetric=False,
-                         module_px=None, spread=None):
+                         module_px=None):
     """Soft mask (0…1) of the periodic area at code-frame points (u, v) in module units.
 
     Frequency passes (``symmetric=False``): the code square less a border (and the ID row's
@@ -192,9 +203,8 @@ def periodic_area_weight(u, v, n_modules: int, config: EstimatorConfig, symmetri
     point-symmetric content: the code square less the ID row and its mirror (the last row) and
     less all four corners (or, with ``symmetric_mask="pair"``, only the corner finder and its
     mirror: the right and bottom finders are each other's mirror image). The sides carry no ID
-    and need no border. ``spread`` (modules; symmetric passes): the mask convolved with a
-    Gaussian of that σ, as the band-pass blurs it (the fit weights of the symmetric passes).
-    ``module_px``: the module size (px), for ``blur_margin``.
+    and need no border. ``module_px``: the module size (px), for ``blur_margin`` and
+    ``symmetric_corner_blur``.
     For N < 33 the margins and taper shrink (down to ¼ at N = 17) so that some area is left.
 
     ``config.layout == "patch"`` (a finder-less dot patch): the whole N×N square in both kinds
@@ -207,7 +217,7 @@ def periodic_area_weight(u, v, n_modules: int, config: EstimatorConfig, symmetri
         step = _smooth_step
         if symmetric:
             tw = tw if config.symmetric_taper is None else config.symmetric_taper
-            step = _septic_step if spread is None else _widened_step(tw, spread)
+            step = _septic_step
             # a negative side border reaches into the background (all four sides: no ID)
             half = half - (config.symmetric_side_border or 0.0)
         return step((half - jnp.abs(u)) / tw) * step((half - jnp.abs(v)) / tw)
@@ -224,8 +234,6 @@ def periodic_area_weight(u, v, n_modules: int, config: EstimatorConfig, symmetri
             corner = config.symmetric_corner
         side = border if config.symmetric_side_border is None else config.symmetric_side_border
     step = _septic_step if symmetric else _smooth_step
-    if symmetric and spread is not None:
-        step = _widened_step(taper * shrink, spread)
     blur = 0.0 if module_px is None else config.blur_margin / module_px
     # the blur of the ID row reaches a fixed distance in pixels; the sides carry no ID
     side_blur = blur if not symmetric or config.symmetric_side_border is None else 0.0
@@ -235,7 +243,9 @@ def periodic_area_weight(u, v, n_modules: int, config: EstimatorConfig, symmetri
     body = step((inner_u - jnp.abs(u)) / tw) * step((inner_v - jnp.abs(v)) / tw)
     if not symmetric and config.id_margin:  # the ID row (v < 0) only: slopes need no symmetry
         body = body * step((inner_v - config.id_margin + v) / tw)
-    corner_edge = max(half - (FINDER_SIZE + 1) - corner * shrink - tw / 2, 1.0)
+    if symmetric and module_px is not None:
+        corner = corner + config.symmetric_corner_blur / module_px
+    corner_edge = jnp.maximum(half - (FINDER_SIZE + 1) - corner * shrink - tw / 2, 1.0)
     if symmetric and config.symmetric_mask == "all":  # four corners: 2 steps, not 4
         au, av = jnp.abs(u), jnp.abs(v)
         return body * (1 - step((au - corner_edge) / tw) * step((av - corner_edge) / tw))
@@ -260,15 +270,6 @@ def _septic_step(t):
     x = jnp.clip(t / 2.2584 + 0.5, 0.0, 1.0)
     x2 = x * x
     return x2 * x2 * (35 + x * (-84 + x * (70 - 20 * x)))
-
-
-def _widened_step(taper, spread):
-    """The mask's step (of a taper of ``taper`` modules, ≈ a Gaussian-smoothed step) convolved
-    with a Gaussian of σ = ``spread`` modules, as a function of the same t (widths add in
-    quadrature)."""
-    sigma0 = taper / (1.81 * 2**0.5)
-    widen = jnp.sqrt(1 + (spread / sigma0) ** 2)
-    return lambda t: _septic_step(t / widen)
 
 
 def _disc_weight(x, y, cx, cy, radius, width):
@@ -314,10 +315,10 @@ def symmetric_pass_count(size: int, pixel_period: float | None, config: Estimato
     (None: unknown) — ``config.symmetric_passes`` when set. Each pass places the symmetric mask
     at the previous centre, and its centre error is a small fraction of that placement error.
     Where the snapshot spans ≥ 12 periods the frequency passes' centre is within ≈ 1e-4 px
-    and one pass leaves ≤ 2e-7 px on ideal images (8 px periods, S = 256; 2e-5 px std at 4 px,
-    S = 128, the pixel sampling's limit); with fewer (a partly seen code) their centre is far
-    off, and one pass leaves 3e-4 px at S/λ = 4 where two leave 7e-5 px: two passes then, and
-    when the period is unknown."""
+    and one pass leaves ≤ 2e-7 px on ideal images (8 px periods, S = 256; 4e-6 px std at 4 px,
+    S = 128); with fewer (a partly seen code) their centre is far off, and one pass leaves
+    6e-5 px at S/λ = 4 where two leave 5e-6 px: two passes then, and when the period is
+    unknown."""
     if config.symmetric_passes is not None:
         return int(config.symmetric_passes)
     if pixel_period is None:
@@ -500,40 +501,42 @@ def _estimate_one(snapshot, rough, pixel_period, sign, n_modules: int, config: E
     phase_pol = origin_phase + jnp.where(sign > 0, 0.0, jnp.pi).astype(dtype)
     disc_radius = s / 2 - 3.0
 
-    def bandpass(spec, k):
-        """Gaussian band-pass at ``k``: the cropped spectrum times the filter, the carrier,
-        and the power in the band Σ|F|²·g."""
-        vals, carrier = crop_at(spec, k)
+    # the spectral windows, cropped once at the bins nearest the components' first
+    # frequencies: the passes re-centre the band-pass within them (by a fraction of a bin)
+    windows, carriers = jax.vmap(lambda k: crop_at(spectrum, k))(ks)
+
+    def bandpass(vals, carrier, k):
+        """Gaussian band-pass at ``k`` of a spectral window ``vals`` centred on the bin
+        ``carrier`` (rad/px): the filtered window and the power in the band Σ|F|²·g."""
         fx, fy = crop_freqs(carrier)
         gx = jnp.exp(-((fx - k[0]) ** 2) / (2 * sigma_f**2))
         gy = jnp.exp(-((fy - k[1]) ** 2) / (2 * sigma_f**2))
         filtered = vals * gy[:, None] * gx[None, :]
-        return filtered, carrier, jnp.sum((filtered * jnp.conj(vals)).real)
+        return filtered, jnp.sum((filtered * jnp.conj(vals)).real)
 
-    def fit_all(spec, ks, weight_mask, steps=_FIRST_STEPS):
-        """Band-pass around every component at once, and fit each phase plane: refined
-        frequencies (rad/px), phases at the origin, weights, rms residuals, band powers."""
-        filtered, carriers, band = jax.vmap(lambda k: bandpass(spec, k))(ks)
+    def fit_all(ks, weight_mask, steps=_FIRST_STEPS):
+        """Band-pass around each component of ``ks`` (the first len(ks)) at once, and fit each
+        phase plane: refined frequencies (rad/px), phases at the origin, weights, rms
+        residuals, band powers."""
+        n = ks.shape[0]
+        filtered, band = jax.vmap(bandpass)(windows[:n], carriers[:n], ks)
         bases = jnp.fft.ifft2(filtered)
         fit = functools.partial(_plane_fit, steps=steps)
         beta, gamma, sw, rms = jax.vmap(fit, in_axes=(0, 0, None, None, None))(
-            bases, ks - carriers, grid, weight_mask, s)
+            bases, ks - carriers[:n], grid, weight_mask, s)
         return ks + beta, gamma, sw, rms, band
 
-    def mask_for(cx, cy, theta, period, x2, y2, symmetric=False, blur_px=None):
-        """The mask at points (x2, y2) px; ``blur_px``: blurred by a Gaussian of that σ (px),
-        the disc's edge widened to match."""
+    def mask_for(cx, cy, theta, period, x2, y2, symmetric=False):
+        """The mask at points (x2, y2) px."""
         m_px = period / 2
         c, sn = jnp.cos(theta), jnp.sin(theta)
         u = (c * (x2 - cx) + sn * (y2 - cy)) / m_px
         v = (-sn * (x2 - cx) + c * (y2 - cy)) / m_px
-        spread = None if blur_px is None else blur_px / m_px
-        width = m_px if blur_px is None else jnp.sqrt(m_px**2 + (2 * blur_px) ** 2)
-        return periodic_area_weight(u, v, n_modules, config, symmetric, m_px, spread) * (
-            _disc_weight(x2, y2, cx, cy, disc_radius - m_px, width))
+        return periodic_area_weight(u, v, n_modules, config, symmetric, m_px) * (
+            _disc_weight(x2, y2, cx, cy, disc_radius - m_px, m_px))
 
     def solve_pose(kmat, gammas, weights, cx, cy):
-        rhs0 = phase_pol - gammas
+        rhs0 = phase_pol[: kmat.shape[0]] - gammas
         # resolve 2kπ with the fundamentals first, then the diagonals with that centre
         cr = jnp.stack([cx, cy])
         n_f = jnp.round((kmat[:2] @ cr - rhs0[:2]) / (2 * jnp.pi))
@@ -544,16 +547,20 @@ def _estimate_one(snapshot, rough, pixel_period, sign, n_modules: int, config: E
         normal = (kmat * w[:, None]).T @ kmat
         centre = jnp.linalg.solve(normal, (kmat * w[:, None]).T @ rhs)
         # lattice basis (k_u, k_v) from all observed components, weighted
-        basis = jnp.linalg.solve((coeff * w[:, None]).T @ coeff, (coeff * w[:, None]).T @ kmat)
+        cf = coeff[: kmat.shape[0]]
+        basis = jnp.linalg.solve((cf * w[:, None]).T @ cf, (cf * w[:, None]).T @ kmat)
         return centre, basis[0], basis[1]
 
-    def hann_pass(carry, steps):
+    def hann_pass(carry, steps, n_fit):
         cx, cy, theta, period, ks, ku, kv, residual = carry
         weight_mask = mask_for(cx, cy, theta, period, xc2, yc2)
+        ks = ks[:n_fit]
         for _ in range(config.iterations - 1):  # static, short: unrolled
-            ks = fit_all(spectrum, ks, weight_mask)[0]
-        ks, gammas, weights, rms, band = fit_all(spectrum, ks, weight_mask, steps)
+            ks = fit_all(ks, weight_mask)[0]
+        ks, gammas, weights, rms, band = fit_all(ks, weight_mask, steps)
         centre, ku, kv = solve_pose(ks, gammas, weights, cx, cy)
+        if n_fit < len(comps):  # the other components from the lattice basis
+            ks = coeff @ jnp.stack([ku, kv])
         theta = jnp.arctan2(ku[1] - kv[0], ku[0] + kv[1])
         period = 4 * jnp.pi / (jnp.linalg.norm(ku) + jnp.linalg.norm(kv))
         # the fit residual of the fundamentals (the diagonals of a small noisy patch can be
@@ -562,30 +569,37 @@ def _estimate_one(snapshot, rough, pixel_period, sign, n_modules: int, config: E
                 band[0] + band[1])
 
     def symmetric_pass(carry):
-        # apodise the snapshot itself with the point-symmetric mask placed at the current
-        # centre: the band-passed phases of a symmetric scene are odd about its centre, so the
-        # fitted planes vanish exactly there (for any real band-pass). Slopes stay from above.
+        # Apodise the snapshot with the point-symmetric mask placed at the current centre c₀:
+        # the transform of a real scene point-symmetric about c is e^(−i k·c) times a real
+        # function, so at each lattice frequency k_j (fixed from the frequency passes) the
+        # phase of D_j = Σ_p m(p)·(s(p) − level)·e^(−i k_j·(p − c₀)) is φ_j − k_j·(c − c₀)
+        # (φ_j the component's phase at the centre: polarity, odd centre). A separable sum:
+        # one (S, S) × (S, 2P) real matrix product, then P dot products along y.
         cx, cy = carry
         full_mask = mask_for(cx, cy, theta, period, xf2, yf2, symmetric=True)
         level = jnp.sum(full_mask * snapshot) / jnp.sum(full_mask)
-        sym_spectrum = jnp.fft.rfft2((snapshot - level) * full_mask)
-        # Fit weights: the apodisation W scales signal and noise alike, so |d|² alone would
-        # favour the mask's core; they are multiplied by B/(B² + ½), with B ≈ G∗W the mask
-        # blurred as the band-pass (a Gaussian G of σ = 1/σ_f px) blurs it: smooth on the
-        # coarse grid (dividing by W itself aliases there) and 0 where the field is only the
-        # band-pass's leakage beyond the mask.
-        blurred = mask_for(cx, cy, theta, period, xc2, yc2, symmetric=True, blur_px=1 / sigma_f)
-        fit_weight = blurred / (blurred**2 + 0.5)
-        k_fit, gammas, weights, _, _ = fit_all(sym_spectrum, ks, fit_weight, _LATER_STEPS)
-        # planes re-expressed with the fixed frequencies, at the current centre
-        gammas = gammas + (k_fit - ks) @ jnp.stack([cx, cy])
-        centre, _, _ = solve_pose(ks, gammas, weights, cx, cy)
-        return centre[0], centre[1]
+        masked = (snapshot - level) * full_mask
+        arg_x = ks[:, 0:1] * (pix - cx)[None, :]  # (P, S)
+        arg_y = ks[:, 1:2] * (pix - cy)[None, :]
+        p = ks.shape[0]
+        cols = masked @ jnp.concatenate([jnp.cos(arg_x), jnp.sin(arg_x)]).T  # (S, 2P)
+        cols = cols[:, :p] - 1j * cols[:, p:]  # Σ_x m·s·e^(−i kx (x − cx))
+        d = jnp.sum((jnp.cos(arg_y) - 1j * jnp.sin(arg_y)).T * cols, axis=0)  # (P,)
+        shift = -jnp.angle(d * jnp.exp(-1j * phase_pol))  # k_j·(c − c₀), rad
+        # least squares over the components, weighted by |D_j|² (the inverse variance of
+        # their phases under white noise)
+        w = d.real**2 + d.imag**2
+        kw = ks * (w / jnp.sum(w))[:, None]
+        delta = jnp.linalg.solve(kw.T @ ks, kw.T @ shift)
+        return cx + delta[0], cy + delta[1]
 
     carry = (rough.x, rough.y, rough.theta, jnp.asarray(pixel_period, dtype), ks, ku, kv,
              jnp.zeros((), dtype), jnp.zeros((), dtype))
     for i in range(config.passes):  # static, short: unrolled (faster than a loop under vmap)
-        carry = hann_pass(carry[:-1], _FIRST_STEPS if i == 0 else _LATER_STEPS)
+        # the first pass fits the fundamentals alone (their frequencies start the diagonals of
+        # the next): the same poses as fitting all four, at two thirds of the pass's cost
+        n_fit = 2 if i == 0 and i < config.passes - 1 else len(comps)
+        carry = hann_pass(carry[:-1], _FIRST_STEPS if i == 0 else _LATER_STEPS, n_fit)
     cx, cy, theta, period, ks, ku, kv, residual, band_power = carry
     for _ in range(symmetric_passes):
         cx, cy = symmetric_pass((cx, cy))
@@ -594,7 +608,7 @@ def _estimate_one(snapshot, rough, pixel_period, sign, n_modules: int, config: E
     theta_v = wrap_angle(jnp.arctan2(kv[1], kv[0]) - jnp.pi / 2)
     non_orth = wrap_angle(jnp.arctan2(kv[1], kv[0]) - theta_u - jnp.pi / 2)
     if config.passes == 0:
-        band_power = jax.vmap(lambda k: bandpass(spectrum, k)[2])(ks[:2]).sum()
+        band_power = jax.vmap(bandpass)(windows[:2], carriers[:2], ks[:2])[1].sum()
     # both half-planes hold the peaks (real image): count the band and its mirror
     peak_power = 2 * band_power / (total_power + jnp.finfo(dtype).tiny)
     theta = wrap_angle(theta)
