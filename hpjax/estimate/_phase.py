@@ -220,7 +220,8 @@ def periodic_area_weight(u, v, n_modules: int, config: EstimatorConfig, symmetri
             step = _septic_step
             # a negative side border reaches into the background (all four sides: no ID)
             half = half - (config.symmetric_side_border or 0.0)
-        return step((half - jnp.abs(u)) / tw) * step((half - jnp.abs(v)) / tw)
+        inv_tw = 1 / tw  # (multiplications: a division per pixel costs several)
+        return step((half - jnp.abs(u)) * inv_tw) * step((half - jnp.abs(v)) * inv_tw)
     # small codes (N < 33) are mostly finders: shrink the margins so some area is left
     shrink = min(1.0, max(0.25, (n_modules - 17) / 16))
     taper, border, corner = config.taper, config.border_margin, config.corner_margin
@@ -238,19 +239,20 @@ def periodic_area_weight(u, v, n_modules: int, config: EstimatorConfig, symmetri
     # the blur of the ID row reaches a fixed distance in pixels; the sides carry no ID
     side_blur = blur if not symmetric or config.symmetric_side_border is None else 0.0
     tw = taper * shrink
+    inv_tw = 1 / tw
     inner_v = half - (border + blur) * shrink - tw / 2
     inner_u = half - (side + side_blur) * shrink - tw / 2
-    body = step((inner_u - jnp.abs(u)) / tw) * step((inner_v - jnp.abs(v)) / tw)
+    body = step((inner_u - jnp.abs(u)) * inv_tw) * step((inner_v - jnp.abs(v)) * inv_tw)
     if not symmetric and config.id_margin:  # the ID row (v < 0) only: slopes need no symmetry
-        body = body * step((inner_v - config.id_margin + v) / tw)
+        body = body * step((inner_v - config.id_margin + v) * inv_tw)
     if symmetric and module_px is not None:
         corner = corner + config.symmetric_corner_blur / module_px
     corner_edge = jnp.maximum(half - (FINDER_SIZE + 1) - corner * shrink - tw / 2, 1.0)
     if symmetric and config.symmetric_mask == "all":  # four corners: 2 steps, not 4
         au, av = jnp.abs(u), jnp.abs(v)
-        return body * (1 - step((au - corner_edge) / tw) * step((av - corner_edge) / tw))
-    u_neg, u_pos = step((-u - corner_edge) / tw), step((u - corner_edge) / tw)
-    v_neg, v_pos = step((-v - corner_edge) / tw), step((v - corner_edge) / tw)
+        return body * (1 - step((au - corner_edge) * inv_tw) * step((av - corner_edge) * inv_tw))
+    u_neg, u_pos = step((-u - corner_edge) * inv_tw), step((u - corner_edge) * inv_tw)
+    v_neg, v_pos = step((-v - corner_edge) * inv_tw), step((v - corner_edge) * inv_tw)
     # corners: top-left = corner finder, top-right = right finder, bottom-left = bottom finder,
     # bottom-right = plain dots
     pair = u_neg * v_neg + u_pos * v_pos
@@ -267,14 +269,14 @@ def _septic_step(t):
     """C³ polynomial step, 10–90 % over |t| < ½ (that of a Gaussian-smoothed step), support
     |t| < 1.13: smooth enough that its pixel samples keep the continuous mask's symmetry (no
     aliasing of a sharp edge), and cheap to evaluate on a whole snapshot."""
-    x = jnp.clip(t / 2.2584 + 0.5, 0.0, 1.0)
+    x = jnp.clip(t * (1 / 2.2584) + 0.5, 0.0, 1.0)
     x2 = x * x
     return x2 * x2 * (35 + x * (-84 + x * (70 - 20 * x)))
 
 
 def _disc_weight(x, y, cx, cy, radius, width):
     r = jnp.sqrt((x - cx) ** 2 + (y - cy) ** 2)
-    return _smooth_step((radius - r) / width)
+    return _smooth_step((radius - r) * (1 / width))
 
 
 def _fft_size(n: int) -> int:
@@ -530,8 +532,9 @@ def _estimate_one(snapshot, rough, pixel_period, sign, n_modules: int, config: E
         """The mask at points (x2, y2) px."""
         m_px = period / 2
         c, sn = jnp.cos(theta), jnp.sin(theta)
-        u = (c * (x2 - cx) + sn * (y2 - cy)) / m_px
-        v = (-sn * (x2 - cx) + c * (y2 - cy)) / m_px
+        c, sn = c / m_px, sn / m_px  # (no division per point)
+        u = c * (x2 - cx) + sn * (y2 - cy)
+        v = -sn * (x2 - cx) + c * (y2 - cy)
         return periodic_area_weight(u, v, n_modules, config, symmetric, m_px) * (
             _disc_weight(x2, y2, cx, cy, disc_radius - m_px, m_px))
 
@@ -577,7 +580,12 @@ def _estimate_one(snapshot, rough, pixel_period, sign, n_modules: int, config: E
         # one (S, S) × (S, 2P) real matrix product, then P dot products along y.
         cx, cy = carry
         full_mask = mask_for(cx, cy, theta, period, xf2, yf2, symmetric=True)
-        level = jnp.sum(full_mask * snapshot) / jnp.sum(full_mask)
+        # the level under the mask, from every other pixel of each other row: an error δ in it
+        # adds δ·Σ m·e^(−i k·(p − c₀)), real and small (the mask is smooth and symmetric about
+        # c₀), and so moves the phases by ≈ δ/A · 1e-2 · k·(c − c₀): nothing (the same poses
+        # to the digits printed, ideal and noisy) for a quarter of the reads
+        sub_mask, sub_snap = full_mask[::2, ::2], snapshot[::2, ::2]
+        level = jnp.sum(sub_mask * sub_snap) / jnp.sum(sub_mask)
         masked = (snapshot - level) * full_mask
         arg_x = ks[:, 0:1] * (pix - cx)[None, :]  # (P, S)
         arg_y = ks[:, 1:2] * (pix - cy)[None, :]
