@@ -220,7 +220,7 @@ def periodic_area_weight(u, v, n_modules: int, config: EstimatorConfig, symmetri
             step = _septic_step
             # a negative side border reaches into the background (all four sides: no ID)
             half = half - (config.symmetric_side_border or 0.0)
-        inv_tw = 1 / tw  # (multiplications: a division per pixel costs several)
+        inv_tw = 1 / tw
         return step((half - jnp.abs(u)) * inv_tw) * step((half - jnp.abs(v)) * inv_tw)
     # small codes (N < 33) are mostly finders: shrink the margins so some area is left
     shrink = min(1.0, max(0.25, (n_modules - 17) / 16))
@@ -532,7 +532,7 @@ def _estimate_one(snapshot, rough, pixel_period, sign, n_modules: int, config: E
         """The mask at points (x2, y2) px."""
         m_px = period / 2
         c, sn = jnp.cos(theta), jnp.sin(theta)
-        c, sn = c / m_px, sn / m_px  # (no division per point)
+        c, sn = c / m_px, sn / m_px
         u = c * (x2 - cx) + sn * (y2 - cy)
         v = -sn * (x2 - cx) + c * (y2 - cy)
         return periodic_area_weight(u, v, n_modules, config, symmetric, m_px) * (

@@ -124,9 +124,12 @@ def _near_count(size: float, pixel_size_min: float, sigma: float, shape) -> int:
     """Static number of pixels the model is rendered on: every pixel centre within
     6.5σ + 0.75 + ``MAX_MOVE`` px of the code's N·λ/2 square (``size``, physical units) at the
     smallest pixel size, at any angle (a convex set of side L holds ≤ (L + 2)² pixel centres);
-    beyond, the renderer's coverage is < 1e-10 and the model is the background."""
+    beyond, the renderer's coverage is < 1e-10 and the model is the background. Rounded up to
+    a multiple of 1024: it is a compile-time size, and refining a stream of images, whose
+    pixel sizes all differ a little, must not compile anew for each (one compilation per image
+    crashed XLA after ≈ 100 in the 200-image acceptance sweep)."""
     side = size / pixel_size_min + 2 * (TAIL_SIGMAS * sigma + 0.75 + MAX_MOVE)
-    return int(min(shape[0] * shape[1], math.ceil((side + 2) ** 2)))
+    return int(min(shape[0] * shape[1], 1024 * math.ceil((side + 2) ** 2 / 1024)))
 
 
 def _coverage_at(code, pose, pixel_size, psf_sigma, px, py, cfg: _Config):
