@@ -64,9 +64,11 @@ def patch_estimator(n_modules: int) -> hpjax.EstimatorConfig:
     the outer dots keep their full weight: over 300 poses the noisy x, y errors fell from
     1.35 to 1.23× the CRLB at P = 5, from 1.18/1.05 to 1.14/1.00 at P = 9 and stayed at
     1.03/0.99 at P = 17; noise-free errors stay ≤ 7e-5 px (max) at P = 5, 2e-5 px at P = 17.
-    A whole module out brings no further gain, two modules out reach the estimator's disc."""
+    A whole module out brings no further gain, two modules out reach the estimator's disc.
+    The first frequency pass fits the diagonals too (``first_pass_diagonals``): from the
+    fundamentals alone one angle in 100 was 3° off at P = 9."""
     return hpjax.EstimatorConfig(layout="patch", search_radius=0.0, diagonals=n_modules >= 17,
-                                 symmetric_side_border=-0.5)
+                                 first_pass_diagonals=True, symmetric_side_border=-0.5)
 
 
 DotPatch = hpjax.DotPatch

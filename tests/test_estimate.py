@@ -210,3 +210,18 @@ def test_patch_symmetric_mask_reaches_into_the_background():
             assert float(periodic_area_weight(u, v, n, cfg, symmetric=True)[0]) == \
                 pytest.approx(0.5, abs=1e-6)
         assert float(periodic_area_weight(edge, zero, n, cfg)[0]) == pytest.approx(0.5, abs=1e-6)
+
+
+def test_first_pass_fundamentals_alone_same_poses(ideal):
+    """The first frequency pass fits the fundamentals alone by default; fitting the diagonals
+    too (``first_pass_diagonals``, for small noisy snapshots) gives the same poses on ideal
+    images (the second pass fits all four either way)."""
+    code, imgs, rough, truth = ideal
+    fast = estimate(imgs[:4], Pose(rough.x[:4], rough.y[:4], rough.theta[:4]), np.full(4, 4.0),
+                    n_modules=33)
+    full = estimate(imgs[:4], Pose(rough.x[:4], rough.y[:4], rough.theta[:4]), np.full(4, 4.0),
+                    n_modules=33, config=EstimatorConfig(first_pass_diagonals=True))
+    np.testing.assert_allclose(np.asarray(fast.pose.x), np.asarray(full.pose.x), atol=2e-6)
+    np.testing.assert_allclose(np.asarray(fast.pose.y), np.asarray(full.pose.y), atol=2e-6)
+    np.testing.assert_allclose(np.asarray(fast.pose.theta), np.asarray(full.pose.theta),
+                               atol=2e-7)

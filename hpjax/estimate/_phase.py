@@ -73,9 +73,13 @@ class EstimatorConfig(eqx.Module):
     iterations : band-pass re-centring iterations per pass (each fits the planes by
         Gauss–Newton steps: three, and one for the last fit of every pass after the first).
     passes : passes with a Hann window and fit weights masked to the periodic area (the first
-        placed from the rough pose, later ones from the previous pass; of several, the first
-        fits the two fundamentals alone); they give the lattice frequencies (angle, period)
-        and a centre.
+        placed from the rough pose, later ones from the previous pass); they give the lattice
+        frequencies (angle, period) and a centre.
+    first_pass_diagonals : the first of several frequency passes fits the diagonal peaks too
+        (with ``diagonals``). False (the default): it fits the two fundamentals alone and the
+        next pass starts the diagonals from them — the same poses at two thirds of the pass's
+        cost where the fundamentals are strong; True for small noisy snapshots (the sizing
+        study's 9 × 9 dot patch at 650 DN noise: one angle 3° off in 100 without).
     symmetric_passes : passes that re-measure only the centre, from the phases of the
         snapshot's Fourier transform at the lattice frequencies (fixed by the frequency passes)
         after apodisation by the point-symmetric mask placed at the current centre (removes the
@@ -123,6 +127,7 @@ class EstimatorConfig(eqx.Module):
     diagonals: bool = eqx.field(static=True, default=True)
     iterations: int = eqx.field(static=True, default=1)  # ≥ 1
     passes: int = eqx.field(static=True, default=2)
+    first_pass_diagonals: bool = eqx.field(static=True, default=False)
     symmetric_passes: int | None = eqx.field(static=True, default=None)
     border_margin: float = eqx.field(static=True, default=1.0)
     blur_margin: float = eqx.field(static=True, default=2.0)
@@ -604,9 +609,9 @@ def _estimate_one(snapshot, rough, pixel_period, sign, n_modules: int, config: E
     carry = (rough.x, rough.y, rough.theta, jnp.asarray(pixel_period, dtype), ks, ku, kv,
              jnp.zeros((), dtype), jnp.zeros((), dtype))
     for i in range(config.passes):  # static, short: unrolled (faster than a loop under vmap)
-        # the first pass fits the fundamentals alone (their frequencies start the diagonals of
-        # the next): the same poses as fitting all four, at two thirds of the pass's cost
-        n_fit = 2 if i == 0 and i < config.passes - 1 else len(comps)
+        # the first of several passes may fit the fundamentals alone (first_pass_diagonals)
+        alone = i == 0 and i < config.passes - 1 and not config.first_pass_diagonals
+        n_fit = 2 if alone else len(comps)
         carry = hann_pass(carry[:-1], _FIRST_STEPS if i == 0 else _LATER_STEPS, n_fit)
     cx, cy, theta, period, ks, ku, kv, residual, band_power = carry
     for _ in range(symmetric_passes):
