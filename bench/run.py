@@ -51,11 +51,12 @@ def run_echo(cmd: list[str], cwd: Path) -> tuple[int, str, float]:
 
 
 def parse_estimate(text: str) -> dict:
-    """(S, dtype) → per-snapshot time / one FFT, from bench/estimate.py's table."""
+    """(S, dtype) → per-snapshot time / one FFT (in cache, and inside a batch of the same
+    size), from bench/estimate.py's table."""
     out = {}
-    for m in re.finditer(rf"^\s*(\d+)\s+(float32|float64)\s+{NUM}\s+{NUM}\s+{NUM}\s+{NUM}\b",
-                         text, re.M):
-        out[(int(m.group(1)), m.group(2))] = float(m.group(6))
+    for m in re.finditer(rf"^\s*(\d+)\s+(float32|float64)\s+{NUM}\s+{NUM}\s+{NUM}\s+{NUM}"
+                         rf"\s+{NUM}\b", text, re.M):
+        out[(int(m.group(1)), m.group(2))] = (float(m.group(6)), float(m.group(7)))
     return out
 
 
@@ -81,7 +82,8 @@ def summary(results: dict, failed: list[str], total: float) -> list[str]:
     est = results.get("estimate", {})
     if est:
         for size in sorted({s for s, _ in est}):
-            row = ", ".join(f"{d} {est[(s, d)]:.1f}" for s, d in sorted(est) if s == size)
+            row = ", ".join(f"{d} {est[(s, d)][0]:.1f} ({est[(s, d)][1]:.2f} inside a batch)"
+                            for s, d in sorted(est) if s == size)
             lines.append(f"estimator, per snapshot / one {size}×{size} complex FFT: {row}")
     else:
         lines.append("estimator: no figures (bench/estimate.py skipped or failed)")

@@ -180,7 +180,7 @@ def test_sizing_full(tmp_path):
         g = row[p, "refined"]
         assert max(_f(g[f"ratio_{ax}"]) for ax in ("x", "y", "theta")) <= 1.5, p
     # the targets: the estimator within 1.4× (x, y) and 1.8× (θ) of the bound at every
-    # count, the refinement within 1.1× (measured ≤ 1.32 / 1.29 and 0.98–1.05, 400 poses)
+    # count, the refinement within 1.1× (measured ≤ 1.28 / 1.29 and 0.98–1.05, 400 poses)
     missed = [(p, c, ax, round(_f(row[p, c][f"ratio_{ax}"]), 2)) for (p, c) in row
               if c in ("noisy", "refined") for ax in ("x", "y", "theta")
               if _f(row[p, c][f"ratio_{ax}"]) > (1.1 if c == "refined" else
