@@ -217,10 +217,10 @@ def test_first_pass_fundamentals_alone_same_poses(ideal):
     too (``first_pass_diagonals``, for small noisy snapshots) gives the same poses on ideal
     images (the second pass fits all four either way)."""
     code, imgs, rough, truth = ideal
-    fast = estimate(imgs[:4], Pose(rough.x[:4], rough.y[:4], rough.theta[:4]), np.full(4, 4.0),
-                    n_modules=33)
-    full = estimate(imgs[:4], Pose(rough.x[:4], rough.y[:4], rough.theta[:4]), np.full(4, 4.0),
-                    n_modules=33, config=EstimatorConfig(first_pass_diagonals=True))
+    r = Pose(rough.x[:4], rough.y[:4], rough.theta[:4])
+    fast = estimate(imgs[:4], r, np.full(4, 4.0), n_modules=33)
+    full = estimate(imgs[:4], r, np.full(4, 4.0), n_modules=33,
+                    config=EstimatorConfig(first_pass_diagonals=True))
     np.testing.assert_allclose(np.asarray(fast.pose.x), np.asarray(full.pose.x), atol=2e-6)
     np.testing.assert_allclose(np.asarray(fast.pose.y), np.asarray(full.pose.y), atol=2e-6)
     np.testing.assert_allclose(np.asarray(fast.pose.theta), np.asarray(full.pose.theta),
