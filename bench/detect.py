@@ -98,7 +98,7 @@ def breakdown(image, repeats: int) -> dict[str, float]:
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--repeats", type=int, default=3, help="steady-state calls (best kept)")
+    parser.add_argument("--repeats", type=int, default=10, help="steady-state calls (best kept)")
     args = parser.parse_args(argv)
     print(f"hpjax {hpjax.__version__}, jax {jax.__version__}, devices {jax.devices()}")
     image, t_render = build_image()

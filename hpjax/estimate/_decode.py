@@ -33,6 +33,21 @@ def sample_bilinear(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarr
     return np.where(inside, v, np.nan)
 
 
+def _bilinear_within(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """:func:`sample_bilinear` for points known to lie in [0, cols − 2] × [0, rows − 2] (no
+    clipping, no NaN test)."""
+    cols = image.shape[1]
+    x0 = x.astype(np.intp)  # floor: x ≥ 0
+    y0 = y.astype(np.intp)
+    fx, fy = x - x0, y - y0
+    flat = image.ravel()
+    i00 = y0 * cols + x0
+    v00, v01 = flat[i00], flat[i00 + 1]
+    v10, v11 = flat[i00 + cols], flat[i00 + cols + 1]
+    top = v00 + fx * (v01 - v00)
+    return top + fy * (v10 + fx * (v11 - v10) - top)
+
+
 def module_levels(image, n_modules, x, y, theta, module_px, samples: int = 5,
                   extent: float = 0.7, rows: int | None = None) -> np.ndarray:
     """Mean image level over the central ``extent`` (fraction of the side) of every module,
@@ -51,7 +66,8 @@ def module_levels(image, n_modules, x, y, theta, module_px, samples: int = 5,
     if c0 >= 0 and r0 >= 0 and c1 <= width and r1 <= height:
         # all samples inside: gather from the code's crop (cache-friendly on large images)
         c0, c1, r0, r1 = int(c0), int(c1), int(r0), int(r1)
-        return sample_bilinear(image[r0:r1, c0:c1], px - c0, py - r0).mean(axis=(2, 3))
+        crop = np.ascontiguousarray(image[r0:r1, c0:c1], dtype=np.float64)
+        return _bilinear_within(crop, px - c0, py - r0).mean(axis=(2, 3))
     return sample_bilinear(image, px, py).mean(axis=(2, 3))
 
 

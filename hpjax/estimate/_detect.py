@@ -22,9 +22,10 @@ from ._finders import (
 from ._marker import Marker
 from ._phase import OK, STATUS_NAMES, EstimatorConfig, estimate
 
-SNAPSHOT_SIZES = (64, 96, 128, 192, 256, 384, 512, 768, 1024)
-"""Snapshot sides (px) detect and the Tracker pick from: powers of two and 1.5× them (fast
-FFT sizes), so a code never gets a snapshot of more than 1.5× its rotated side."""
+SNAPSHOT_SIZES = (64, 80, 96, 128, 160, 192, 256, 320, 384, 512, 640, 768, 1024)
+"""Snapshot sides (px) detect and the Tracker pick from: powers of two and 1.25× / 1.5× them
+(fast FFT sizes, 2^k·5 and 2^k·3), so a code never gets a snapshot of more than 1.33× its
+rotated side."""
 REDUCTIONS = (3, 2)  # point-sampling factors of the fast finder search, tried in turn
 MIN_REDUCED_SIDE = 384  # px: smallest reduced image side worth a reduced search
 MIN_SAMPLES_PER_MODULE = 2.25  # reduced px per module for a trusted reduced search
@@ -59,8 +60,10 @@ def standard_snapshot_size(side: float) -> int:
 
 
 def snapshot_size_for(code: CoarseCode) -> int:
-    """Smallest standard snapshot size holding the rotated code and a module of margin."""
-    return standard_snapshot_size((code.n_modules + 2) * code.module * math.sqrt(2))
+    """Smallest standard snapshot size holding the code, rotated by its coarse angle, with a
+    module of margin on every side (and a module more for the coarse angle's error)."""
+    turn = abs(math.cos(code.theta)) + abs(math.sin(code.theta))  # 1 … √2
+    return standard_snapshot_size(((code.n_modules + 2) * turn + 1) * code.module)
 
 
 def extract_snapshot(image: np.ndarray, cx: float, cy: float, size: int, out=None):

@@ -61,10 +61,20 @@ def _despeckle(binary: np.ndarray, size: int) -> np.ndarray:
 def _fill_holes(image: np.ndarray) -> tuple[np.ndarray, int]:
     """A component's image with its holes filled (background not 8-connected to the outside,
     as ``regionprops.image_filled``) and its number of 4-connected holes (Euler = 1 − holes)."""
-    padded = np.pad(~image, 1, constant_values=True)
+    h, w = image.shape
+    padded = np.ones((h + 2, w + 2), bool)  # (np.pad costs more than the labelling here)
+    padded[1:-1, 1:-1] = ~image
+    background, count = measure.label(padded, connectivity=1, return_num=True)
+    if count == 2:  # one hole (a finder ring): filled unless it touches the outside diagonally
+        outside = background == background[0, 0]
+        hole = (background != 0) & ~outside
+        inner = hole[1:-1, 1:-1]  # the hole never reaches the padding
+        if any((inner & outside[1 + dr : h + 1 + dr, 1 + dc : w + 1 + dc]).any()
+               for dr, dc in ((-1, -1), (-1, 1), (1, -1), (1, 1))):
+            return image.copy(), 1
+        return image | inner, 1
     outside = measure.label(padded, connectivity=2)
-    filled = image | (outside[1:-1, 1:-1] != outside[0, 0])
-    return filled, int(measure.label(padded, connectivity=1).max()) - 1
+    return image | (outside[1:-1, 1:-1] != outside[0, 0]), count - 1
 
 
 def _hull_pixels(image: np.ndarray) -> int:
@@ -106,6 +116,26 @@ def _hull_pixels(image: np.ndarray) -> int:
     return int(np.clip(np.where(np.isfinite(count), count, 0), 0, None).sum())
 
 
+def _bounding_boxes(labels: np.ndarray, wanted: np.ndarray) -> list[tuple[int, ...]]:
+    """(label, r0, c0, r1, c1) of each wanted label (bool per label), in label order: the
+    ``bbox`` of :func:`skimage.measure.regionprops`, from one pass over the wanted pixels."""
+    rr, cc = np.nonzero(wanted[labels])
+    if not len(rr):
+        return []
+    ll = labels[rr, cc]
+    n = len(wanted)
+    big = np.iinfo(np.intp).max
+    r0, c0 = np.full(n, big), np.full(n, big)
+    r1, c1 = np.full(n, -1), np.full(n, -1)
+    np.minimum.at(r0, ll, rr)
+    np.minimum.at(c0, ll, cc)
+    np.maximum.at(r1, ll, rr)
+    np.maximum.at(c1, ll, cc)
+    found = np.flatnonzero(r1 >= 0)
+    return list(zip(found.tolist(), r0[found].tolist(), c0[found].tolist(),
+                    (r1[found] + 1).tolist(), (c1[found] + 1).tolist(), strict=True))
+
+
 def _finders_in(binary: np.ndarray, polarity: str, min_module: float, max_module: float,
                 quick: bool = False):
     labels = measure.label(binary, connectivity=2)
@@ -127,21 +157,20 @@ def _finders_in(binary: np.ndarray, polarity: str, min_module: float, max_module
         ring_labels = ring_labels[(inner != 0) & (inner != ring_labels)]
     keep = np.zeros(len(areas), bool)
     keep[ring_labels] = True
-    candidates = np.where(keep[labels], labels, 0)
     out = []
-    for p in measure.regionprops(candidates):
-        r0, c0, r1, c1 = p.bbox
+    for label, r0, c0, r1, c1 in _bounding_boxes(labels, keep):
         h, w = r1 - r0, c1 - c0
         if not 0.5 < h / w < 2.0:
             continue
-        if quick and labels[(r0 + r1) // 2, (c0 + c1) // 2] in (0, p.label):
+        if quick and labels[(r0 + r1) // 2, (c0 + c1) // 2] in (0, label):
             continue  # no core at the bbox centre: skip the costly hole filling
         # (the helpers give regionprops' area_filled, euler_number, area_convex, cheaper)
-        filled_img, holes = _fill_holes(p.image)
+        area = int(areas[label])
+        filled_img, holes = _fill_holes(labels[r0:r1, c0:c1] == label)
         filled = int(filled_img.sum())
-        if filled > max_filled or filled <= p.area:  # no hole
+        if filled > max_filled or filled <= area:  # no hole
             continue
-        ring_frac = p.area / filled
+        ring_frac = area / filled
         if not 0.25 < ring_frac < 0.8 or holes != 1:  # Euler number 0
             continue
         # a square ring: its filled region is convex
@@ -152,14 +181,14 @@ def _finders_in(binary: np.ndarray, polarity: str, min_module: float, max_module
         if not (0 <= iy < labels.shape[0] and 0 <= ix < labels.shape[1]):
             continue
         core_label = labels[iy, ix]
-        if core_label == 0 or core_label == p.label:
+        if core_label == 0 or core_label == label:
             continue
         core_frac = areas[core_label] / filled
         if not 0.05 < core_frac < 0.45:
             continue
         # a threshold bias δ grows the outer side (7m + 2δ) and shrinks the hole (5m − 2δ):
         # their mean side, 6m, does not depend on it
-        module = (math.sqrt(filled) + math.sqrt(max(filled - p.area, 0.0))) / 12.0
+        module = (math.sqrt(filled) + math.sqrt(max(filled - area, 0.0))) / 12.0
         window = labels[r0:r1, c0:c1] == core_label
         ky, kx = np.argwhere(window).mean(axis=0) + (r0, c0)
         if math.hypot(ky - fy, kx - fx) > module:
@@ -251,6 +280,15 @@ def reduce_image(image: np.ndarray, factor: int, average: bool = False):
     return sum(rows[:, j::f] for j in range(f)) / f**2, (f - 1) / 2
 
 
+def _percentile(values: np.ndarray, q: float) -> float:
+    """``np.percentile(values, q)`` (linear) of a 1-D array, by partition (less overhead)."""
+    pos = q / 100 * (len(values) - 1)
+    lo = int(math.floor(pos))
+    hi = min(lo + 1, len(values) - 1)
+    part = np.partition(values, (lo, hi))
+    return float(part[lo] + (pos - lo) * (part[hi] - part[lo]))
+
+
 def active_boxes(image: np.ndarray, tile: int = 16, contrast: float = 2.0,
                  max_fraction: float = 0.5) -> list[tuple[slice, slice]]:
     """Regions of interest (row, col slices) of a 2-D image: the tiles (``tile`` px square)
@@ -278,16 +316,20 @@ def active_boxes(image: np.ndarray, tile: int = 16, contrast: float = 2.0,
     ccounts = np.full(nc, float(tile))
     ccounts[-1] += cols - nc * tile
     n = counts[:, None] * ccounts[None, :]
-    a = np.asarray(image, dtype=np.float64)
+    a = np.ascontiguousarray(image, dtype=np.float64)  # a strided view: copied once
     mean = tile_sums(a) / n
     std = np.sqrt(np.maximum(tile_sums(a * a) / n - mean**2, 0.0))
-    floor = np.percentile(std, 10)
-    active = morphology.dilation(std > contrast * floor, np.ones((3, 3), bool))
+    floor = _percentile(std.ravel(), 10.0)
+    seed = np.pad(std > contrast * floor, 1)
+    active = np.zeros((nr, nc), bool)  # dilation by a 3×3 square
+    for dr in range(3):
+        for dc in range(3):
+            active |= seed[dr : dr + nr, dc : dc + nc]
     if active.mean() > max_fraction:
         return whole
     boxes = []
-    for p in measure.regionprops(measure.label(active, connectivity=2)):
-        r0, c0, r1, c1 = p.bbox
+    labels = measure.label(active, connectivity=2)
+    for _, r0, c0, r1, c1 in _bounding_boxes(labels, np.arange(labels.max() + 1) > 0):
         boxes.append((slice(r0 * tile, rows if r1 == nr else r1 * tile),
                       slice(c0 * tile, cols if c1 == nc else c1 * tile)))
     return boxes

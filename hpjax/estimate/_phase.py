@@ -653,9 +653,8 @@ def _estimate_one(snapshot, rough, pixel_period, sign, n_modules: int, config: E
     )
 
 
-@eqx.filter_jit
-def _estimate_batch(snapshots, rough, pixel_period, sign, n_modules, config, crop=None,
-                    symmetric_passes=None):
+def _estimate_batch_impl(snapshots, rough, pixel_period, sign, n_modules, config, crop=None,
+                         symmetric_passes=None):
     """The batched core (jit): ``crop`` None means ``config.band_window``, else S (exact at any
     period, and slow: inside a caller's ``jit`` set ``band_window`` from :func:`crop_size`);
     ``symmetric_passes`` None means ``config.symmetric_passes``, else 2."""
@@ -668,6 +667,13 @@ def _estimate_batch(snapshots, rough, pixel_period, sign, n_modules, config, cro
     # on a CPU than one vmap over 64 snapshots of 256²)
     return jax.lax.map(fn, (snapshots, rough, pixel_period, sign),
                        batch_size=min(_CHUNK, snapshots.shape[0]))
+
+
+_estimate_batch = eqx.filter_jit(_estimate_batch_impl)
+# estimate()'s own entry: every static argument given (hashable), the rest arrays. jax.jit's
+# C++ dispatch costs ≈ 0.3 ms a call against ≈ 1.2 ms for eqx.filter_jit's pytree partition
+# (measured on two 384² snapshots: a quarter of detect's estimator time)
+_estimate_batch_static = jax.jit(_estimate_batch_impl, static_argnums=(4, 5, 6, 7))
 
 
 def _concrete_periods(pixel_period) -> np.ndarray | None:
@@ -736,7 +742,9 @@ def estimate(
     :class:`PhaseEstimate` with a per-element ``status``; one bad element never raises.
     """
     config = EstimatorConfig() if config is None else config
-    snapshots = jnp.asarray(snapshots)
+    # host inputs stay numpy up to the jitted call (one transfer there, no per-field dispatch)
+    xp = jnp if isinstance(snapshots, jax.Array) else np
+    snapshots = xp.asarray(snapshots)
     if not jnp.issubdtype(snapshots.dtype, jnp.floating):
         snapshots = snapshots.astype(jnp.result_type(float))
     if snapshots.ndim not in (2, 3) or snapshots.shape[-1] != snapshots.shape[-2]:
@@ -751,13 +759,15 @@ def estimate(
                                        None if periods is None else float(periods.max()), config)
 
     def field(v):
-        return jnp.broadcast_to(jnp.asarray(v, dtype), (b,))
+        if isinstance(v, jax.Array):
+            return jnp.broadcast_to(v.astype(dtype), (b,))
+        return np.broadcast_to(np.asarray(v, dtype), (b,))
 
     rough_b = Pose(field(rough.x), field(rough.y), field(rough.theta))
     if isinstance(polarity, str):
         if polarity not in ("bright", "dark"):
             raise ValueError(f"polarity must be 'bright' or 'dark', got {polarity!r}")
         polarity = 1.0 if polarity == "bright" else -1.0
-    out = _estimate_batch(batch, rough_b, field(pixel_period), field(polarity), int(n_modules),
-                          config, crop, n_symmetric)
+    out = _estimate_batch_static(batch, rough_b, field(pixel_period), field(polarity),
+                                 int(n_modules), config, crop, n_symmetric)
     return jax.tree_util.tree_map(lambda a: a[0], out) if single else out
