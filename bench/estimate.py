@@ -87,10 +87,13 @@ def bench(images, truth, size: int, dtype: str, batch: int, repeats: int, budget
     args, t = make_batch(images, truth, size, batch, np.dtype(dtype), rng)
 
     start = time.perf_counter()
-    # inside a jit the rough periods are traced: size the spectral windows from them here, as a
-    # user's jit must (hpjax.estimate does it itself when called with concrete periods)
+    # inside a jit the rough periods are traced: size the spectral windows (and the symmetric
+    # passes' window) from them here, as a user's jit must (hpjax.estimate does it itself when
+    # called with concrete periods)
+    periods = np.asarray(args[2])
     config = with_band_window(hpjax.EstimatorConfig(symmetric_passes=symmetric_passes), size,
-                              float(np.min(np.asarray(args[2]))))
+                              float(periods.min()), max_period=float(periods.max()),
+                              n_modules=33)
     est = jax.jit(lambda s, r, p: hpjax.estimate(s, r, p, n_modules=33, config=config))
     est = est.lower(*args).compile()
     compile_s = time.perf_counter() - start

@@ -275,6 +275,7 @@ def estimate_sharded(snapshots, rough, pixel_period, *, n_modules: int = 33,
     inputs = (snaps, Pose(field(rough.x), field(rough.y), field(rough.theta)),
               field(pixel_period), field(polarity))
     # the mapped estimator sees traced periods: fix its period-dependent choices here
-    config = config_for_periods(config, snaps.shape[-1], np.asarray(inputs[2], float))
+    config = config_for_periods(config, snaps.shape[-1], np.asarray(inputs[2], float),
+                                int(n_modules))
     return sharded_map(_estimate_one(int(n_modules), config), inputs, devices=devices,
                        mesh=mesh, chunk=chunk, block=block, spmd=spmd)

@@ -225,3 +225,62 @@ def test_first_pass_fundamentals_alone_same_poses(ideal):
     np.testing.assert_allclose(np.asarray(fast.pose.y), np.asarray(full.pose.y), atol=2e-6)
     np.testing.assert_allclose(np.asarray(fast.pose.theta), np.asarray(full.pose.theta),
                                atol=2e-7)
+
+
+def test_symmetric_window_same_poses_and_its_period_limit(ideal):
+    """With concrete periods the symmetric passes work on a window that holds their mask
+    (112 px of S = 128 at 4 px): the same poses as on the whole snapshot; a window too small
+    for the measured period flags the elements "period-range" instead of clipping the mask."""
+    from hpjax.estimate import with_band_window
+    from hpjax.estimate._phase import _symmetric_window_limits, symmetric_window_size
+
+    code, imgs, rough, truth = ideal
+    auto = EstimatorConfig()
+    assert symmetric_window_size(S, 4.0, 33, auto) == 112
+    assert symmetric_window_size(S, None, 33, auto) == S  # unknown periods: the whole
+    assert symmetric_window_size(256, 8.0, 33, auto) == 208
+    assert _symmetric_window_limits(256, 208, 33, auto) == (pytest.approx(5.15, abs=0.01), False)
+    assert with_band_window(auto, 256, 8.0, max_period=8.0).symmetric_window == 208
+    assert with_band_window(auto, 256, 8.0).symmetric_window is None
+    r = Pose(rough.x[:4], rough.y[:4], rough.theta[:4])
+    window = estimate(imgs[:4], r, np.full(4, 4.0), n_modules=33)
+    whole = estimate(imgs[:4], r, np.full(4, 4.0), n_modules=33,
+                     config=EstimatorConfig(symmetric_window=S))
+    for a, b in ((window.pose.x, whole.pose.x), (window.pose.y, whole.pose.y)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-9)
+    small = estimate(imgs[:4], r, np.full(4, 4.0), n_modules=33,
+                     config=EstimatorConfig(symmetric_window=64))  # serves modules ≤ 1.4 px
+    assert [STATUS_NAMES[int(k)] for k in np.asarray(small.status)] == ["period-range"] * 4
+    with pytest.raises(ValueError, match="symmetric_window"):
+        EstimatorConfig(symmetric_window=63)
+
+
+@pytest.mark.parametrize("n_modules, module_px", [(17, 2.0), (33, 2.0), (33, 8.0)])
+def test_symmetric_mask_matches_its_definition(n_modules, module_px):
+    """The symmetric mask (one step per axis where its body and corner edges lie apart) equals
+    the code square less the ID row's border and its mirror and less all four 8×8 corners, each
+    edge a C³ septic step (numpy reference, four steps)."""
+    from hpjax.estimate._phase import _edges_apart, periodic_area_weight
+    from hpjax.layout import FINDER_SIZE
+
+    cfg = EstimatorConfig()
+    assert _edges_apart(n_modules, cfg)
+    g = np.linspace(-n_modules / 2 - 2, n_modules / 2 + 2, 301)
+    u, v = np.meshgrid(g, g)
+    got = np.asarray(periodic_area_weight(jnp.asarray(u), jnp.asarray(v), n_modules, cfg,
+                                          symmetric=True, module_px=module_px))
+
+    def septic(t):
+        x = np.clip(t / 2.2584 + 0.5, 0, 1)
+        return x**4 * (35 - 84 * x + 70 * x**2 - 20 * x**3)
+
+    shrink = min(1.0, max(0.25, (n_modules - 17) / 16))
+    tw, half = cfg.symmetric_taper * shrink, n_modules / 2
+    inner_u = half - cfg.symmetric_side_border * shrink - tw / 2
+    inner_v = half - (cfg.symmetric_border + cfg.blur_margin / module_px) * shrink - tw / 2
+    corner = cfg.symmetric_corner + cfg.symmetric_corner_blur / module_px
+    edge = max(half - (FINDER_SIZE + 1) - corner * shrink - tw / 2, 1.0)  # finder + separator
+    au, av = np.abs(u), np.abs(v)
+    want = (septic((inner_u - au) / tw) * septic((inner_v - av) / tw)
+            * (1 - septic((au - edge) / tw) * septic((av - edge) / tw)))
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)

@@ -114,6 +114,11 @@ class EstimatorConfig(eqx.Module):
         −``symmetric_side_border`` modules on all four sides).
     band_window : side (bins) of the spectral window inverse-transformed around each peak
         (None: sized from the rough period by :func:`crop_size`).
+    symmetric_window : side (px) of the square around the centre on which the symmetric passes
+        evaluate their mask and sum (None: the whole snapshot, or sized from concrete rough
+        periods by :func:`symmetric_window_size`: the mask's reach for periods up to 1.25×
+        the largest). Smaller than the snapshot, it bounds the period the passes can serve: a
+        measured period beyond it gets status "period-range" instead of a clipped mask.
     crop_sigmas : half-width of that window in band-pass σ, when sized from the period.
     search_radius : radius of the spectral peak search around the rough lattice frequency, as
         a fraction of it (0: no search, start from the rough period and angle — for small,
@@ -143,6 +148,7 @@ class EstimatorConfig(eqx.Module):
     slope_corners: str = eqx.field(static=True, default="finders")
     layout: str = eqx.field(static=True, default="hp")
     band_window: int | None = eqx.field(static=True, default=None)
+    symmetric_window: int | None = eqx.field(static=True, default=None)
     crop_sigmas: float = eqx.field(static=True, default=3.0)
     search_radius: float = eqx.field(static=True, default=0.25)
     min_peak: float = eqx.field(static=True, default=1e-3)
@@ -160,6 +166,10 @@ class EstimatorConfig(eqx.Module):
         if self.band_window is not None and self.band_window < 8:
             raise ValueError(f"EstimatorConfig.band_window must be ≥ 8 bins, got "
                              f"{self.band_window}")
+        if self.symmetric_window is not None and (self.symmetric_window < 16
+                                                  or self.symmetric_window % 2):
+            raise ValueError(f"EstimatorConfig.symmetric_window must be an even size ≥ 16 px, "
+                             f"got {self.symmetric_window}")
 
 
 class PhaseEstimate(eqx.Module):
@@ -247,7 +257,8 @@ def periodic_area_weight(u, v, n_modules: int, config: EstimatorConfig, symmetri
     inv_tw = 1 / tw
     inner_v = half - (border + blur) * shrink - tw / 2
     inner_u = half - (side + side_blur) * shrink - tw / 2
-    body = step((inner_u - jnp.abs(u)) * inv_tw) * step((inner_v - jnp.abs(v)) * inv_tw)
+    if not (symmetric and config.symmetric_mask == "all"):
+        body = step((inner_u - jnp.abs(u)) * inv_tw) * step((inner_v - jnp.abs(v)) * inv_tw)
     if not symmetric and config.id_margin:  # the ID row (v < 0) only: slopes need no symmetry
         body = body * step((inner_v - config.id_margin + v) * inv_tw)
     if symmetric and module_px is not None:
@@ -255,6 +266,20 @@ def periodic_area_weight(u, v, n_modules: int, config: EstimatorConfig, symmetri
     corner_edge = jnp.maximum(half - (FINDER_SIZE + 1) - corner * shrink - tw / 2, 1.0)
     if symmetric and config.symmetric_mask == "all":  # four corners: 2 steps, not 4
         au, av = jnp.abs(u), jnp.abs(v)
+        if _edges_apart(n_modules, config):
+            # each axis's body edge (near inner) and corner edge (near corner_edge) lie more
+            # than two step supports apart: one step per axis, at the nearer edge, gives both
+            # (the other is exactly 1 there) — the same values, at half the cost on the
+            # symmetric passes' full-size mask
+            def edges(a, inner):
+                near = a < 0.5 * (inner + corner_edge)
+                t = step(jnp.where(near, (a - corner_edge) * inv_tw, (inner - a) * inv_tw))
+                return jnp.where(near, 1.0, t), jnp.where(near, t, 1.0)
+
+            body_u, corner_u = edges(au, inner_u)
+            body_v, corner_v = edges(av, inner_v)
+            return body_u * body_v * (1 - corner_u * corner_v)
+        body = step((inner_u - au) * inv_tw) * step((inner_v - av) * inv_tw)
         return body * (1 - step((au - corner_edge) * inv_tw) * step((av - corner_edge) * inv_tw))
     u_neg, u_pos = step((-u - corner_edge) * inv_tw), step((u - corner_edge) * inv_tw)
     v_neg, v_pos = step((-v - corner_edge) * inv_tw), step((v - corner_edge) * inv_tw)
@@ -277,6 +302,85 @@ def _septic_step(t):
     x = jnp.clip(t * (1 / 2.2584) + 0.5, 0.0, 1.0)
     x2 = x * x
     return x2 * x2 * (35 + x * (-84 + x * (70 - 20 * x)))
+
+
+_STEP_REACH = 1.13  # the septic step is 0 below t = −1.13 and 1 above +1.13
+_SMALLEST_MODULE = 1.5  # px: periods below 3 px get status "period-range"
+
+
+def _symmetric_geometry(n_modules: int, config: EstimatorConfig):
+    """Static bounds on the symmetric mask ("hp" layout), in modules, over every module size:
+    the half-extents (u, v) beyond which it is 0, the smallest corner edge reached by its
+    corner cut, the taper tw and the smallest distance between an axis's body edge and its
+    corner edge (the margins' pixel blurs only shrink the mask: left out of the extents)."""
+    half = n_modules / 2
+    shrink = min(1.0, max(0.25, (n_modules - 17) / 16))
+    taper = config.taper if config.symmetric_taper is None else config.symmetric_taper
+    border = config.border_margin if config.symmetric_border is None else config.symmetric_border
+    corner = config.corner_margin if config.symmetric_corner is None else config.symmetric_corner
+    side = border if config.symmetric_side_border is None else config.symmetric_side_border
+    tw = taper * shrink
+    max_blur = config.blur_margin / _SMALLEST_MODULE
+    side_blur = max_blur if config.symmetric_side_border is None else 0.0
+    inner_u, inner_v = half - side * shrink - tw / 2, half - border * shrink - tw / 2
+    corner_edge = max(half - (FINDER_SIZE + 1) - corner * shrink - tw / 2, 1.0)
+    gap = min(inner_u - side_blur * shrink, inner_v - max_blur * shrink) - corner_edge
+    return inner_u, inner_v, corner_edge, tw, gap
+
+
+def _edges_apart(n_modules: int, config: EstimatorConfig) -> bool:
+    """Whether the symmetric mask's body and corner edges lie more than two step supports
+    apart on each axis, at every module size (then one step per axis evaluates both)."""
+    if config.layout != "hp":
+        return False
+    *_, tw, gap = _symmetric_geometry(n_modules, config)
+    return gap > 2 * _STEP_REACH * tw + 1e-6
+
+
+def symmetric_reach(n_modules: int, config: EstimatorConfig) -> float:
+    """Largest distance (modules) from the code centre at which the symmetric mask is not 0,
+    at any angle and module size."""
+    if config.layout == "patch":
+        taper = config.taper if config.symmetric_taper is None else config.symmetric_taper
+        extent = n_modules / 2 - (config.symmetric_side_border or 0.0) + _STEP_REACH * taper
+        return float(np.hypot(extent, extent))
+    inner_u, inner_v, corner_edge, tw, _ = _symmetric_geometry(n_modules, config)
+    eu, ev = inner_u + _STEP_REACH * tw, inner_v + _STEP_REACH * tw
+    if config.symmetric_mask == "pair":  # two corners kept: the whole rectangle
+        return float(np.hypot(eu, ev))
+    cut = corner_edge + _STEP_REACH * tw  # the mask is 0 where both |u| and |v| exceed it
+    return float(max(np.hypot(eu, min(cut, ev)), np.hypot(min(cut, eu), ev)))
+
+
+_PERIOD_SLACK = 1.25
+"""The symmetric window holds the mask for periods up to this factor × the largest rough
+period (the rough period is good to about 20 %)."""
+_WINDOW_STEP = 16  # px: symmetric windows are multiples of it (few distinct compilations)
+
+
+def symmetric_window_size(size: int, pixel_period: float | None, n_modules: int,
+                          config: EstimatorConfig) -> int:
+    """Side (px) of the square on which the symmetric passes work, for snapshots of ``size``
+    px and rough periods up to ``pixel_period`` px (None: unknown, the whole snapshot):
+    ``config.symmetric_window`` when set, else the mask's reach (:func:`symmetric_reach`) for
+    periods up to 1.25× it, with rounding margins, in steps of 16 px, at most ``size``."""
+    if config.symmetric_window is not None:
+        return int(min(config.symmetric_window, size))
+    if pixel_period is None:
+        return size
+    reach = symmetric_reach(n_modules, config) * _PERIOD_SLACK * float(pixel_period) / 2
+    side = 2 * int(np.ceil(reach)) + 8
+    return int(min(size, -(-side // _WINDOW_STEP) * _WINDOW_STEP))
+
+
+def _symmetric_window_limits(size: int, window: int, n_modules: int, config: EstimatorConfig):
+    """The largest module (px) a symmetric window of ``window`` px serves (inf for the whole
+    snapshot), and whether the snapshot's disc can reach the mask there."""
+    if window >= size:
+        return np.inf, True
+    module = (window - 8) / 2 / symmetric_reach(n_modules, config)
+    # the disc weight is 1 within S/2 − 3 − 1.5 modules of the centre (mask_for)
+    return module, module * (symmetric_reach(n_modules, config) + 1.5) > size / 2 - 3
 
 
 def _disc_weight(x, y, cx, cy, radius, width):
@@ -333,18 +437,21 @@ def symmetric_pass_count(size: int, pixel_period: float | None, config: Estimato
     return 1 if size / float(pixel_period) >= _FEW_PERIODS else 2
 
 
-def with_band_window(config: EstimatorConfig, size: int, pixel_period: float
-                     ) -> EstimatorConfig:
+def with_band_window(config: EstimatorConfig, size: int, pixel_period: float, *,
+                     max_period: float | None = None, n_modules: int = 33) -> EstimatorConfig:
     """``config`` with the static choices that depend on the period fixed for snapshots of
     ``size`` px and periods of about ``pixel_period`` px: ``band_window`` (the spectral
-    windows, sized for periods down to it) and ``symmetric_passes``; fields already set are
-    kept. For callers that run the estimator inside their own ``jit``, where the rough period
-    is traced and cannot size them."""
+    windows, sized for periods down to it), ``symmetric_passes`` and, given ``max_period``
+    (the largest rough period, px) and N, ``symmetric_window``; fields already set are kept.
+    For callers that run the estimator inside their own ``jit``, where the rough period is
+    traced and cannot size them."""
     changes = {}
     if config.band_window is None:
         changes["band_window"] = crop_size(size, pixel_period, config)
     if config.symmetric_passes is None:
         changes["symmetric_passes"] = symmetric_pass_count(size, pixel_period, config)
+    if config.symmetric_window is None and max_period is not None:
+        changes["symmetric_window"] = symmetric_window_size(size, max_period, n_modules, config)
     return dataclasses.replace(config, **changes) if changes else config
 
 
@@ -427,7 +534,7 @@ def _search_size(crop: int, config: EstimatorConfig) -> int:
 
 
 def _estimate_one(snapshot, rough, pixel_period, sign, n_modules: int, config: EstimatorConfig,
-                  crop: int, symmetric_passes: int):
+                  crop: int, symmetric_passes: int, symmetric_window: int):
     dtype = snapshot.dtype
     s = snapshot.shape[0]
     half_s = s // 2
@@ -437,7 +544,6 @@ def _estimate_one(snapshot, rough, pixel_period, sign, n_modules: int, config: E
     q = np.round(np.fft.fftfreq(crop) * crop).astype(np.int32)  # bin offsets, iFFT order
     xc2, yc2 = grid[None, :], grid[:, None]
     pix = jnp.arange(s, dtype=dtype)
-    xf2, yf2 = pix[None, :], pix[:, None]
 
     if config.window == "hann":
         hann = np.sin(np.pi * (np.arange(s) + 0.5) / s) ** 2
@@ -533,15 +639,17 @@ def _estimate_one(snapshot, rough, pixel_period, sign, n_modules: int, config: E
             bases, ks - carriers[:n], grid, weight_mask, s)
         return ks + beta, gamma, sw, rms, band
 
-    def mask_for(cx, cy, theta, period, x2, y2, symmetric=False):
-        """The mask at points (x2, y2) px."""
+    def mask_for(cx, cy, theta, period, x2, y2, symmetric=False, disc=True):
+        """The mask at points (x2, y2) px (``disc``: times the snapshot's disc)."""
         m_px = period / 2
         c, sn = jnp.cos(theta), jnp.sin(theta)
         c, sn = c / m_px, sn / m_px
         u = c * (x2 - cx) + sn * (y2 - cy)
         v = -sn * (x2 - cx) + c * (y2 - cy)
-        return periodic_area_weight(u, v, n_modules, config, symmetric, m_px) * (
-            _disc_weight(x2, y2, cx, cy, disc_radius - m_px, m_px))
+        weight = periodic_area_weight(u, v, n_modules, config, symmetric, m_px)
+        if not disc:
+            return weight
+        return weight * _disc_weight(x2, y2, cx, cy, disc_radius - m_px, m_px)
 
     def solve_pose(kmat, gammas, weights, cx, cy):
         rhs0 = phase_pol[: kmat.shape[0]] - gammas
@@ -576,6 +684,26 @@ def _estimate_one(snapshot, rough, pixel_period, sign, n_modules: int, config: E
         return (centre[0], centre[1], theta, period, ks, ku, kv, jnp.max(rms[:2]),
                 band[0] + band[1])
 
+    # the symmetric passes work on a window around the centre that holds their mask (static
+    # side); where it stays inside the snapshot's disc, the disc is 1 on it and is left out
+    side = symmetric_window
+    module_limit, with_disc = _symmetric_window_limits(s, side, n_modules, config)
+
+    def window_at(cx, cy):
+        """The symmetric passes' window of the snapshot and its pixel coordinates (x, y):
+        from even coordinates (the level's pixel subset is the same as on the whole)."""
+        if side >= s:
+            return snapshot, pix, pix
+
+        def start(c):
+            return jnp.clip(2 * jnp.round((c - (side - 1) / 2) / 2), 0, s - side).astype(
+                jnp.int32)
+
+        x0, y0 = start(cx), start(cy)
+        offsets = jnp.arange(side, dtype=dtype)
+        return (jax.lax.dynamic_slice(snapshot, (y0, x0), (side, side)),
+                x0.astype(dtype) + offsets, y0.astype(dtype) + offsets)
+
     def symmetric_pass(carry):
         # Apodise the snapshot with the point-symmetric mask placed at the current centre c₀:
         # the transform of a real scene point-symmetric about c is e^(−i k·c) times a real
@@ -584,16 +712,18 @@ def _estimate_one(snapshot, rough, pixel_period, sign, n_modules: int, config: E
         # (φ_j the component's phase at the centre: polarity, odd centre). A separable sum:
         # one (S, S) × (S, 2P) real matrix product, then P dot products along y.
         cx, cy = carry
-        full_mask = mask_for(cx, cy, theta, period, xf2, yf2, symmetric=True)
+        part, px_x, px_y = window_at(cx, cy)
+        full_mask = mask_for(cx, cy, theta, period, px_x[None, :], px_y[:, None],
+                             symmetric=True, disc=with_disc)
         # the level under the mask, from every other pixel of each other row: an error δ in it
         # adds δ·Σ m·e^(−i k·(p − c₀)), real and small (the mask is smooth and symmetric about
         # c₀), and so moves the phases by ≈ δ/A · 1e-2 · k·(c − c₀): nothing (the same poses
         # to the digits printed, ideal and noisy) for a quarter of the reads
-        sub_mask, sub_snap = full_mask[::2, ::2], snapshot[::2, ::2]
+        sub_mask, sub_snap = full_mask[::2, ::2], part[::2, ::2]
         level = jnp.sum(sub_mask * sub_snap) / jnp.sum(sub_mask)
-        masked = (snapshot - level) * full_mask
-        arg_x = ks[:, 0:1] * (pix - cx)[None, :]  # (P, S)
-        arg_y = ks[:, 1:2] * (pix - cy)[None, :]
+        masked = (part - level) * full_mask
+        arg_x = ks[:, 0:1] * (px_x - cx)[None, :]  # (P, S)
+        arg_y = ks[:, 1:2] * (px_y - cy)[None, :]
         p = ks.shape[0]
         cols = masked @ jnp.concatenate([jnp.cos(arg_x), jnp.sin(arg_x)]).T  # (S, 2P)
         cols = cols[:, :p] - 1j * cols[:, p:]  # Σ_x m·s·e^(−i kx (x − cx))
@@ -630,7 +760,8 @@ def _estimate_one(snapshot, rough, pixel_period, sign, n_modules: int, config: E
         ~jnp.all(jnp.isfinite(values)),
         NON_FINITE,
         jnp.where(
-            (period < 3.0) | (period > s / 3),
+            # (a period beyond the symmetric window's: its mask would have been clipped)
+            (period < 3.0) | (period > s / 3) | (period > 2 * module_limit),
             PERIOD_RANGE,
             jnp.where(
                 peak_power < config.min_peak,
@@ -654,7 +785,7 @@ def _estimate_one(snapshot, rough, pixel_period, sign, n_modules: int, config: E
 
 
 def _estimate_batch_impl(snapshots, rough, pixel_period, sign, n_modules, config, crop=None,
-                         symmetric_passes=None):
+                         symmetric_passes=None, symmetric_window=None):
     """The batched core (jit): ``crop`` None means ``config.band_window``, else S (exact at any
     period, and slow: inside a caller's ``jit`` set ``band_window`` from :func:`crop_size`);
     ``symmetric_passes`` None means ``config.symmetric_passes``, else 2."""
@@ -662,7 +793,10 @@ def _estimate_batch_impl(snapshots, rough, pixel_period, sign, n_modules, config
         crop = _static_crop(snapshots.shape[-1], None, config)
     if symmetric_passes is None:
         symmetric_passes = symmetric_pass_count(snapshots.shape[-1], None, config)
-    fn = lambda a: _estimate_one(*a, n_modules, config, crop, symmetric_passes)
+    if symmetric_window is None:
+        symmetric_window = symmetric_window_size(snapshots.shape[-1], None, n_modules, config)
+    fn = lambda a: _estimate_one(*a, n_modules, config, crop, symmetric_passes,
+                                 symmetric_window)
     # vmapped chunks of 8, in sequence: a chunk's full-size arrays stay in cache (≈ 1.4× faster
     # on a CPU than one vmap over 64 snapshots of 256²)
     return jax.lax.map(fn, (snapshots, rough, pixel_period, sign),
@@ -673,7 +807,7 @@ _estimate_batch = eqx.filter_jit(_estimate_batch_impl)
 # estimate()'s own entry: every static argument given (hashable), the rest arrays. jax.jit's
 # C++ dispatch costs ≈ 0.3 ms a call against ≈ 1.2 ms for eqx.filter_jit's pytree partition
 # (measured on two 384² snapshots: a quarter of detect's estimator time)
-_estimate_batch_static = jax.jit(_estimate_batch_impl, static_argnums=(4, 5, 6, 7))
+_estimate_batch_static = jax.jit(_estimate_batch_impl, static_argnums=(4, 5, 6, 7, 8))
 
 
 def _concrete_periods(pixel_period) -> np.ndarray | None:
@@ -688,18 +822,20 @@ def _concrete_periods(pixel_period) -> np.ndarray | None:
     return finite if finite.size else None
 
 
-def config_for_periods(config: EstimatorConfig, size: int, pixel_period) -> EstimatorConfig:
-    """``config`` with ``band_window`` and ``symmetric_passes`` fixed from a batch's concrete
-    periods as :func:`estimate` chooses them (the smallest period sizes the windows, the largest
-    sets the passes), for a caller that maps the estimator over traced periods; unchanged when
-    the periods are traced too."""
+def config_for_periods(config: EstimatorConfig, size: int, pixel_period, n_modules: int = 33
+                       ) -> EstimatorConfig:
+    """``config`` with ``band_window``, ``symmetric_passes`` and ``symmetric_window`` fixed from
+    a batch's concrete periods as :func:`estimate` chooses them (the smallest period sizes the
+    spectral windows, the largest sets the passes and their window), for a caller that maps
+    the estimator over traced periods; unchanged when the periods are traced too."""
     periods = _concrete_periods(pixel_period)
     if periods is None:
         return config
     if config.symmetric_passes is None:
         config = dataclasses.replace(config, symmetric_passes=symmetric_pass_count(
             size, float(periods.max()), config))
-    return with_band_window(config, size, float(periods.min()))
+    return with_band_window(config, size, float(periods.min()), max_period=float(periods.max()),
+                            n_modules=n_modules)
 
 
 def _static_crop(size: int, pixel_period, config: EstimatorConfig) -> int:
@@ -755,8 +891,9 @@ def estimate(
     dtype = batch.dtype
     crop = _static_crop(batch.shape[-1], pixel_period, config)
     periods = _concrete_periods(pixel_period)
-    n_symmetric = symmetric_pass_count(batch.shape[-1],
-                                       None if periods is None else float(periods.max()), config)
+    largest = None if periods is None else float(periods.max())
+    n_symmetric = symmetric_pass_count(batch.shape[-1], largest, config)
+    window = symmetric_window_size(batch.shape[-1], largest, int(n_modules), config)
 
     def field(v):
         if isinstance(v, jax.Array):
@@ -769,5 +906,5 @@ def estimate(
             raise ValueError(f"polarity must be 'bright' or 'dark', got {polarity!r}")
         polarity = 1.0 if polarity == "bright" else -1.0
     out = _estimate_batch_static(batch, rough_b, field(pixel_period), field(polarity),
-                                 int(n_modules), config, crop, n_symmetric)
+                                 int(n_modules), config, crop, n_symmetric, window)
     return jax.tree_util.tree_map(lambda a: a[0], out) if single else out
