@@ -213,18 +213,22 @@ def test_patch_symmetric_mask_reaches_into_the_background():
 
 
 def test_first_pass_fundamentals_alone_same_poses(ideal):
-    """The first frequency pass fits the fundamentals alone by default; fitting the diagonals
-    too (``first_pass_diagonals``, for small noisy snapshots) gives the same poses on ideal
-    images (the second pass fits all four either way)."""
+    """The first frequency pass fits the fundamentals alone, from the central ±1 σ of the
+    spectral windows, by default; fitting the diagonals too (``first_pass_diagonals``, for small
+    noisy snapshots) or from the whole windows (``first_pass_sigmas=None``) gives the same
+    poses on ideal images (the second pass fits all four from the whole windows either way)."""
     code, imgs, rough, truth = ideal
     r = Pose(rough.x[:4], rough.y[:4], rough.theta[:4])
     fast = estimate(imgs[:4], r, np.full(4, 4.0), n_modules=33)
-    full = estimate(imgs[:4], r, np.full(4, 4.0), n_modules=33,
-                    config=EstimatorConfig(first_pass_diagonals=True))
-    np.testing.assert_allclose(np.asarray(fast.pose.x), np.asarray(full.pose.x), atol=2e-6)
-    np.testing.assert_allclose(np.asarray(fast.pose.y), np.asarray(full.pose.y), atol=2e-6)
-    np.testing.assert_allclose(np.asarray(fast.pose.theta), np.asarray(full.pose.theta),
-                               atol=2e-7)
+    for config in (EstimatorConfig(first_pass_diagonals=True),
+                   EstimatorConfig(first_pass_sigmas=None)):
+        full = estimate(imgs[:4], r, np.full(4, 4.0), n_modules=33, config=config)
+        np.testing.assert_allclose(np.asarray(fast.pose.x), np.asarray(full.pose.x), atol=2e-6)
+        np.testing.assert_allclose(np.asarray(fast.pose.y), np.asarray(full.pose.y), atol=2e-6)
+        np.testing.assert_allclose(np.asarray(fast.pose.theta), np.asarray(full.pose.theta),
+                                   atol=2e-7)
+    with pytest.raises(ValueError, match="first_pass_sigmas"):
+        EstimatorConfig(first_pass_sigmas=0.0)
 
 
 def test_symmetric_window_same_poses_and_its_period_limit(ideal):

@@ -116,14 +116,18 @@ def _hull_pixels(image: np.ndarray) -> int:
     return int(np.clip(np.where(np.isfinite(count), count, 0), 0, None).sum())
 
 
-def _bounding_boxes(labels: np.ndarray, wanted: np.ndarray) -> list[tuple[int, ...]]:
-    """(label, r0, c0, r1, c1) of each wanted label (bool per label), in label order: the
-    ``bbox`` of :func:`skimage.measure.regionprops`, from one pass over the wanted pixels."""
+def _pixels_of(labels: np.ndarray, wanted: np.ndarray):
+    """Rows, columns and labels of the pixels of the wanted labels (bool per label), in raster
+    order."""
     rr, cc = np.nonzero(wanted[labels])
+    return rr, cc, labels[rr, cc]
+
+
+def _bounding_boxes(n: int, rr, cc, ll) -> list[tuple[int, ...]]:
+    """(label, r0, c0, r1, c1) of each label (< n) among pixels (rr, cc) labelled ``ll``, in
+    label order: the ``bbox`` of :func:`skimage.measure.regionprops`, in one pass."""
     if not len(rr):
         return []
-    ll = labels[rr, cc]
-    n = len(wanted)
     big = np.iinfo(np.intp).max
     r0, c0 = np.full(n, big), np.full(n, big)
     r1, c1 = np.full(n, -1), np.full(n, -1)
@@ -146,19 +150,20 @@ def _finders_in(binary: np.ndarray, polarity: str, min_module: float, max_module
     # and noise make tens of thousands of components
     ring_labels = np.flatnonzero((areas >= min_area) & (areas <= max_filled))
     ring_labels = ring_labels[ring_labels > 0]
+    keep = np.zeros(len(areas), bool)
+    keep[ring_labels] = True
+    rr, cc, ll = _pixels_of(labels, keep)  # the plausible rings' pixels
     if quick and len(ring_labels):
         # a ring's centroid lies on its core (another component): vectorised, before the
         # per-region work
-        rr, cc = np.indices(labels.shape)
-        flat = labels.ravel()
-        cy = np.bincount(flat, rr.ravel(), len(areas))[ring_labels] / areas[ring_labels]
-        cx = np.bincount(flat, cc.ravel(), len(areas))[ring_labels] / areas[ring_labels]
+        cy = np.bincount(ll, rr, len(areas))[ring_labels] / areas[ring_labels]
+        cx = np.bincount(ll, cc, len(areas))[ring_labels] / areas[ring_labels]
         inner = labels[np.rint(cy).astype(int), np.rint(cx).astype(int)]
-        ring_labels = ring_labels[(inner != 0) & (inner != ring_labels)]
-    keep = np.zeros(len(areas), bool)
-    keep[ring_labels] = True
+        keep[ring_labels[(inner == 0) | (inner == ring_labels)]] = False
+        on_ring = keep[ll]
+        rr, cc, ll = rr[on_ring], cc[on_ring], ll[on_ring]
     out = []
-    for label, r0, c0, r1, c1 in _bounding_boxes(labels, keep):
+    for label, r0, c0, r1, c1 in _bounding_boxes(len(areas), rr, cc, ll):
         h, w = r1 - r0, c1 - c0
         if not 0.5 < h / w < 2.0:
             continue
@@ -329,7 +334,8 @@ def active_boxes(image: np.ndarray, tile: int = 16, contrast: float = 2.0,
         return whole
     boxes = []
     labels = measure.label(active, connectivity=2)
-    for _, r0, c0, r1, c1 in _bounding_boxes(labels, np.arange(labels.max() + 1) > 0):
+    n = labels.max() + 1
+    for _, r0, c0, r1, c1 in _bounding_boxes(n, *_pixels_of(labels, np.arange(n) > 0)):
         boxes.append((slice(r0 * tile, rows if r1 == nr else r1 * tile),
                       slice(c0 * tile, cols if c1 == nc else c1 * tile)))
     return boxes

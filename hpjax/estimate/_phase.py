@@ -120,6 +120,12 @@ class EstimatorConfig(eqx.Module):
         the largest). Smaller than the snapshot, it bounds the period the passes can serve: a
         measured period beyond it gets status "period-range" instead of a clipped mask.
     crop_sigmas : half-width of that window in band-pass σ, when sized from the period.
+    first_pass_sigmas : half-width (band-pass σ) of the central part of the window that the first
+        of several frequency passes inverse-transforms (None: the whole window). That pass only
+        places the masks and band-passes of the next one: from ±1 σ (W = 27 instead of 72 at
+        S = 256, 8 px) the poses are the same to 1e-9 px on ideal images and to the printed
+        digits on noisy ones, for rough poses up to 0.7 px, 6° and 10 % of the period off,
+        at ≈ 85 % of the time.
     search_radius : radius of the spectral peak search around the rough lattice frequency, as
         a fraction of it (0: no search, start from the rough period and angle — for small,
         noisy snapshots whose rough pose is good: a noise peak can win the search there).
@@ -150,6 +156,7 @@ class EstimatorConfig(eqx.Module):
     band_window: int | None = eqx.field(static=True, default=None)
     symmetric_window: int | None = eqx.field(static=True, default=None)
     crop_sigmas: float = eqx.field(static=True, default=3.0)
+    first_pass_sigmas: float | None = eqx.field(static=True, default=1.0)
     search_radius: float = eqx.field(static=True, default=0.25)
     min_peak: float = eqx.field(static=True, default=1e-3)
     max_residual: float = eqx.field(static=True, default=1.0)
@@ -163,6 +170,9 @@ class EstimatorConfig(eqx.Module):
                                  f"{getattr(self, name)!r}")
         if self.iterations < 1:
             raise ValueError(f"EstimatorConfig.iterations must be ≥ 1, got {self.iterations}")
+        if self.first_pass_sigmas is not None and not self.first_pass_sigmas > 0:
+            raise ValueError(f"EstimatorConfig.first_pass_sigmas must be > 0, got "
+                             f"{self.first_pass_sigmas}")
         if self.band_window is not None and self.band_window < 8:
             raise ValueError(f"EstimatorConfig.band_window must be ≥ 8 bins, got "
                              f"{self.band_window}")
@@ -526,6 +536,15 @@ def _tukey_window(s: int) -> np.ndarray:
     return np.where(r < 0.875, 1.0, np.cos(np.clip((r - 0.875) / 0.125, 0, 1) * np.pi / 2) ** 2)
 
 
+def _first_window(crop: int, config: EstimatorConfig) -> int:
+    """Side (bins) of the first of several frequency passes' window: ±``first_pass_sigmas`` σ
+    of the band-pass within the W-window (±``crop_sigmas`` σ), a fast FFT size, at most W."""
+    if config.first_pass_sigmas is None:
+        return crop
+    need = int(np.ceil((crop - 2) * config.first_pass_sigmas / config.crop_sigmas)) + 2
+    return int(min(crop, _fft_size(need)))
+
+
 def _search_size(crop: int, config: EstimatorConfig) -> int:
     """Side (bins) of the window searched for a peak: ±0.3 k (the search radius is ¼ k, k in
     bins ≈ (W − 2)/(2·crop_sigmas·bandwidth) for a window W sized by :func:`crop_size`)."""
@@ -542,7 +561,6 @@ def _estimate_one(snapshot, rough, pixel_period, sign, n_modules: int, config: E
     # coarse grid (px) on which the demodulated fields come out of the W-point inverse FFTs
     grid = jnp.asarray(np.arange(crop) * (s / crop), dtype)
     q = np.round(np.fft.fftfreq(crop) * crop).astype(np.int32)  # bin offsets, iFFT order
-    xc2, yc2 = grid[None, :], grid[:, None]
     pix = jnp.arange(s, dtype=dtype)
 
     if config.window == "hann":
@@ -568,8 +586,17 @@ def _estimate_one(snapshot, rough, pixel_period, sign, n_modules: int, config: E
 
     q_freq = jnp.asarray(q * (two_pi / s), dtype)  # rad/px
 
-    def crop_freqs(carrier):
-        return carrier[0] + q_freq, carrier[1] + q_freq
+    def resolution(w):
+        """The first pass's sub-window: (positions of its bins in the W-window, or None for the
+        whole, bin frequency offsets (rad/px), coarse grid (px))."""
+        if w >= crop:
+            return None, q_freq, grid
+        qw = np.round(np.fft.fftfreq(w) * w).astype(np.int32)  # iFFT order, as q
+        return (qw % crop, jnp.asarray(qw * (two_pi / s), dtype),
+                jnp.asarray(np.arange(w) * (s / w), dtype))
+
+    full_res = resolution(crop)
+    first_res = resolution(_first_window(crop, config))
 
     search = _search_size(crop, config)
     q_search = np.arange(search) - search // 2  # bin offsets, centred
@@ -618,25 +645,29 @@ def _estimate_one(snapshot, rough, pixel_period, sign, n_modules: int, config: E
     # frequencies: the passes re-centre the band-pass within them (by a fraction of a bin)
     windows, carriers = jax.vmap(lambda k: crop_at(spectrum, k))(ks)
 
-    def bandpass(vals, carrier, k):
+    def bandpass(vals, carrier, k, q_offsets=q_freq):
         """Gaussian band-pass at ``k`` of a spectral window ``vals`` centred on the bin
-        ``carrier`` (rad/px): the filtered window and the power in the band Σ|F|²·g."""
-        fx, fy = crop_freqs(carrier)
+        ``carrier`` (rad/px), its bins at ``q_offsets`` (rad/px) from it: the filtered window
+        and the power in the band Σ|F|²·g."""
+        fx, fy = carrier[0] + q_offsets, carrier[1] + q_offsets
         gx = jnp.exp(-((fx - k[0]) ** 2) / (2 * sigma_f**2))
         gy = jnp.exp(-((fy - k[1]) ** 2) / (2 * sigma_f**2))
         filtered = vals * gy[:, None] * gx[None, :]
         return filtered, jnp.sum((filtered * jnp.conj(vals)).real)
 
-    def fit_all(ks, weight_mask, steps=_FIRST_STEPS):
+    def fit_all(ks, weight_mask, steps=_FIRST_STEPS, res=full_res):
         """Band-pass around each component of ``ks`` (the first len(ks)) at once, and fit each
-        phase plane: refined frequencies (rad/px), phases at the origin, weights, rms
-        residuals, band powers."""
+        phase plane on the grid of ``res``: refined frequencies (rad/px), phases at the
+        origin, weights, rms residuals, band powers."""
         n = ks.shape[0]
-        filtered, band = jax.vmap(bandpass)(windows[:n], carriers[:n], ks)
+        pos, q_offsets, res_grid = res
+        vals = windows[:n] if pos is None else windows[:n][:, pos][:, :, pos]
+        filtered, band = jax.vmap(bandpass, in_axes=(0, 0, 0, None))(
+            vals, carriers[:n], ks, q_offsets)
         bases = jnp.fft.ifft2(filtered)
         fit = functools.partial(_plane_fit, steps=steps)
         beta, gamma, sw, rms = jax.vmap(fit, in_axes=(0, 0, None, None, None))(
-            bases, ks - carriers[:n], grid, weight_mask, s)
+            bases, ks - carriers[:n], res_grid, weight_mask, s)
         return ks + beta, gamma, sw, rms, band
 
     def mask_for(cx, cy, theta, period, x2, y2, symmetric=False, disc=True):
@@ -667,13 +698,14 @@ def _estimate_one(snapshot, rough, pixel_period, sign, n_modules: int, config: E
         basis = jnp.linalg.solve((cf * w[:, None]).T @ cf, (cf * w[:, None]).T @ kmat)
         return centre, basis[0], basis[1]
 
-    def hann_pass(carry, steps, n_fit):
+    def hann_pass(carry, steps, n_fit, res=full_res):
         cx, cy, theta, period, ks, ku, kv, residual = carry
-        weight_mask = mask_for(cx, cy, theta, period, xc2, yc2)
+        res_grid = res[2]
+        weight_mask = mask_for(cx, cy, theta, period, res_grid[None, :], res_grid[:, None])
         ks = ks[:n_fit]
         for _ in range(config.iterations - 1):  # static, short: unrolled
-            ks = fit_all(ks, weight_mask)[0]
-        ks, gammas, weights, rms, band = fit_all(ks, weight_mask, steps)
+            ks = fit_all(ks, weight_mask, res=res)[0]
+        ks, gammas, weights, rms, band = fit_all(ks, weight_mask, steps, res)
         centre, ku, kv = solve_pose(ks, gammas, weights, cx, cy)
         if n_fit < len(comps):  # the other components from the lattice basis
             ks = coeff @ jnp.stack([ku, kv])
@@ -742,7 +774,9 @@ def _estimate_one(snapshot, rough, pixel_period, sign, n_modules: int, config: E
         # the first of several passes may fit the fundamentals alone (first_pass_diagonals)
         alone = i == 0 and i < config.passes - 1 and not config.first_pass_diagonals
         n_fit = 2 if alone else len(comps)
-        carry = hann_pass(carry[:-1], _FIRST_STEPS if i == 0 else _LATER_STEPS, n_fit)
+        first = i == 0 and i < config.passes - 1
+        carry = hann_pass(carry[:-1], _FIRST_STEPS if i == 0 else _LATER_STEPS, n_fit,
+                          first_res if first else full_res)
     cx, cy, theta, period, ks, ku, kv, residual, band_power = carry
     for _ in range(symmetric_passes):
         cx, cy = symmetric_pass((cx, cy))
@@ -751,7 +785,8 @@ def _estimate_one(snapshot, rough, pixel_period, sign, n_modules: int, config: E
     theta_v = wrap_angle(jnp.arctan2(kv[1], kv[0]) - jnp.pi / 2)
     non_orth = wrap_angle(jnp.arctan2(kv[1], kv[0]) - theta_u - jnp.pi / 2)
     if config.passes == 0:
-        band_power = jax.vmap(bandpass)(windows[:2], carriers[:2], ks[:2])[1].sum()
+        band_power = jax.vmap(bandpass, in_axes=(0, 0, 0, None))(
+            windows[:2], carriers[:2], ks[:2], q_freq)[1].sum()
     # both half-planes hold the peaks (real image): count the band and its mirror
     peak_power = 2 * band_power / (total_power + jnp.finfo(dtype).tiny)
     theta = wrap_angle(theta)
