@@ -135,8 +135,9 @@ def bench(dtype: str, frames, truth, markers, repeats: int, scan: bool) -> dict:
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=6)
-    parser.add_argument("--repeats", type=int, default=1, help="timed passes (best kept)")
-    parser.add_argument("--detect-frames", type=int, default=1,
+    parser.add_argument("--repeats", type=int, default=3,
+                        help="timed passes (best kept; the first pass warms up the stacking)")
+    parser.add_argument("--detect-frames", type=int, default=3,
                         help="frames timed with hpjax.detect (after the first, warm-up call)")
     parser.add_argument("--dtypes", default="float64,float32")
     parser.add_argument("--scan", action="store_true",

@@ -512,8 +512,8 @@ class Tracker:
         Parameters
         ----------
         frame : (rows, cols) image (DN), numpy or JAX, any real numeric dtype; it is moved to
-            the device as it is and converted there to the estimator dtype, so one compiled
-            step serves every frame dtype.
+            the device as it is and only the snapshots cut from it are converted to the
+            estimator dtype (one compilation of the step per frame dtype).
         redetect : re-detect lost markers on this frame (default: the tracker's ``redetect``):
             when a seeded marker is lost, :func:`hpjax.detect` runs on the frame, codes found
             are matched to lost slots by ID and nearest position (and fill empty slots), and
@@ -524,10 +524,9 @@ class Tracker:
         :class:`TrackResult` for this frame (``reseeded`` marks the recovered slots).
         """
         frame = _check_frame(frame, self.spec.frame_shape)
-        # to the device in its own dtype, converted there: one compiled step for every dtype
-        device_frame = jnp.asarray(frame)
-        if device_frame.dtype != jnp.dtype(self.spec.dtype):
-            device_frame = device_frame.astype(self.spec.dtype)
+        # to the device in its own dtype; the step converts only its snapshots (converting a
+        # 2456×2054 uint16 frame to float64 cost twice the rest of the step)
+        device_frame = jax.device_put(frame)  # (half the time of jnp.asarray for numpy)
         before = self.state
         state, result = track_step(self.spec, before, device_frame)
         self.state = state
