@@ -334,7 +334,7 @@ def active_boxes(image: np.ndarray, tile: int = 16, contrast: float = 2.0,
         return whole
     boxes = []
     labels = measure.label(active, connectivity=2)
-    n = labels.max() + 1
+    n = int(labels.max()) + 1
     for _, r0, c0, r1, c1 in _bounding_boxes(n, *_pixels_of(labels, np.arange(n) > 0)):
         boxes.append((slice(r0 * tile, rows if r1 == nr else r1 * tile),
                       slice(c0 * tile, cols if c1 == nc else c1 * tile)))
