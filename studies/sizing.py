@@ -66,9 +66,13 @@ def patch_estimator(n_modules: int) -> hpjax.EstimatorConfig:
     1.03/0.99 at P = 17; noise-free errors stay ≤ 7e-5 px (max) at P = 5, 2e-5 px at P = 17.
     A whole module out brings no further gain, two modules out reach the estimator's disc.
     The first frequency pass fits the diagonals too (``first_pass_diagonals``): from the
-    fundamentals alone one angle in 100 was 3° off at P = 9."""
+    fundamentals alone one angle in 100 was 3° off at P = 9; and from the whole spectral
+    windows (``first_pass_sigmas=None``): from their central ±1 σ (12 of 32 bins here) one
+    estimate in 400 failed at P = 9 (status "bad-fit", and so a NaN refinement), at ±1.5 σ
+    one too, at ±2 σ none."""
     return hpjax.EstimatorConfig(layout="patch", search_radius=0.0, diagonals=n_modules >= 17,
-                                 first_pass_diagonals=True, symmetric_side_border=-0.5)
+                                 first_pass_diagonals=True, first_pass_sigmas=None,
+                                 symmetric_side_border=-0.5)
 
 
 DotPatch = hpjax.DotPatch

@@ -125,7 +125,8 @@ class EstimatorConfig(eqx.Module):
         places the masks and band-passes of the next one: from ±1 σ (W = 27 instead of 72 at
         S = 256, 8 px) the poses are the same to 1e-9 px on ideal images and to the printed
         digits on noisy ones, for rough poses up to 0.7 px, 6° and 10 % of the period off,
-        at ≈ 85 % of the time.
+        at ≈ 85 % of the time. None for small, very noisy snapshots: on the sizing study's
+        9 × 9 dot patch at 650 DN (W = 32, 12 bins at ±1 σ) one estimate in 400 failed.
     search_radius : radius of the spectral peak search around the rough lattice frequency, as
         a fraction of it (0: no search, start from the rough period and angle — for small,
         noisy snapshots whose rough pose is good: a noise peak can win the search there).
