@@ -285,15 +285,6 @@ def reduce_image(image: np.ndarray, factor: int, average: bool = False):
     return sum(rows[:, j::f] for j in range(f)) / f**2, (f - 1) / 2
 
 
-def _percentile(values: np.ndarray, q: float) -> float:
-    """``np.percentile(values, q)`` (linear) of a 1-D array, by partition (less overhead)."""
-    pos = q / 100 * (len(values) - 1)
-    lo = int(math.floor(pos))
-    hi = min(lo + 1, len(values) - 1)
-    part = np.partition(values, (lo, hi))
-    return float(part[lo] + (pos - lo) * (part[hi] - part[lo]))
-
-
 def active_boxes(image: np.ndarray, tile: int = 16, contrast: float = 2.0,
                  max_fraction: float = 0.5) -> list[tuple[slice, slice]]:
     """Regions of interest (row, col slices) of a 2-D image: the tiles (``tile`` px square)
@@ -324,18 +315,15 @@ def active_boxes(image: np.ndarray, tile: int = 16, contrast: float = 2.0,
     a = np.ascontiguousarray(image, dtype=np.float64)  # a strided view: copied once
     mean = tile_sums(a) / n
     std = np.sqrt(np.maximum(tile_sums(a * a) / n - mean**2, 0.0))
-    floor = _percentile(std.ravel(), 10.0)
-    seed = np.pad(std > contrast * floor, 1)
-    active = np.zeros((nr, nc), bool)  # dilation by a 3×3 square
-    for dr in range(3):
-        for dc in range(3):
-            active |= seed[dr : dr + nr, dc : dc + nc]
+    floor = np.percentile(std, 10)
+    active = morphology.dilation(std > contrast * floor, np.ones((3, 3), bool))
     if active.mean() > max_fraction:
         return whole
     boxes = []
     labels = measure.label(active, connectivity=2)
-    n = int(labels.max()) + 1
-    for _, r0, c0, r1, c1 in _bounding_boxes(n, *_pixels_of(labels, np.arange(n) > 0)):
+    n_labels = int(labels.max()) + 1
+    for _, r0, c0, r1, c1 in _bounding_boxes(n_labels,
+                                             *_pixels_of(labels, np.arange(n_labels) > 0)):
         boxes.append((slice(r0 * tile, rows if r1 == nr else r1 * tile),
                       slice(c0 * tile, cols if c1 == nc else c1 * tile)))
     return boxes

@@ -217,6 +217,24 @@ def _smooth_step(t):
     return t * t * (3 - 2 * t)
 
 
+def _mask_margins(n_modules: int, config: EstimatorConfig, symmetric: bool):
+    """The "hp" mask's margin factor and its taper, border, corner and side margins (modules)
+    for one kind of pass (the symmetric passes' own fields where set)."""
+    # small codes (N < 33) are mostly finders: shrink the margins so some area is left
+    shrink = min(1.0, max(0.25, (n_modules - 17) / 16))
+    taper, border, corner = config.taper, config.border_margin, config.corner_margin
+    side = border
+    if symmetric:
+        if config.symmetric_taper is not None:
+            taper = config.symmetric_taper
+        if config.symmetric_border is not None:
+            border = config.symmetric_border
+        if config.symmetric_corner is not None:
+            corner = config.symmetric_corner
+        side = border if config.symmetric_side_border is None else config.symmetric_side_border
+    return shrink, taper, border, corner, side
+
+
 def periodic_area_weight(u, v, n_modules: int, config: EstimatorConfig, symmetric=False,
                          module_px=None):
     """Soft mask (0…1) of the periodic area at code-frame points (u, v) in module units.
@@ -248,18 +266,7 @@ def periodic_area_weight(u, v, n_modules: int, config: EstimatorConfig, symmetri
             half = half - (config.symmetric_side_border or 0.0)
         inv_tw = 1 / tw
         return step((half - jnp.abs(u)) * inv_tw) * step((half - jnp.abs(v)) * inv_tw)
-    # small codes (N < 33) are mostly finders: shrink the margins so some area is left
-    shrink = min(1.0, max(0.25, (n_modules - 17) / 16))
-    taper, border, corner = config.taper, config.border_margin, config.corner_margin
-    side = border
-    if symmetric:
-        if config.symmetric_taper is not None:
-            taper = config.symmetric_taper
-        if config.symmetric_border is not None:
-            border = config.symmetric_border
-        if config.symmetric_corner is not None:
-            corner = config.symmetric_corner
-        side = border if config.symmetric_side_border is None else config.symmetric_side_border
+    shrink, taper, border, corner, side = _mask_margins(n_modules, config, symmetric)
     step = _septic_step if symmetric else _smooth_step
     blur = 0.0 if module_px is None else config.blur_margin / module_px
     # the blur of the ID row reaches a fixed distance in pixels; the sides carry no ID
@@ -325,11 +332,7 @@ def _symmetric_geometry(n_modules: int, config: EstimatorConfig):
     corner cut, the taper tw and the smallest distance between an axis's body edge and its
     corner edge (the margins' pixel blurs only shrink the mask: left out of the extents)."""
     half = n_modules / 2
-    shrink = min(1.0, max(0.25, (n_modules - 17) / 16))
-    taper = config.taper if config.symmetric_taper is None else config.symmetric_taper
-    border = config.border_margin if config.symmetric_border is None else config.symmetric_border
-    corner = config.corner_margin if config.symmetric_corner is None else config.symmetric_corner
-    side = border if config.symmetric_side_border is None else config.symmetric_side_border
+    shrink, taper, border, corner, side = _mask_margins(n_modules, config, True)
     tw = taper * shrink
     max_blur = config.blur_margin / _SMALLEST_MODULE
     side_blur = max_blur if config.symmetric_side_border is None else 0.0
@@ -389,9 +392,10 @@ def _symmetric_window_limits(size: int, window: int, n_modules: int, config: Est
     snapshot), and whether the snapshot's disc can reach the mask there."""
     if window >= size:
         return np.inf, True
-    module = (window - 8) / 2 / symmetric_reach(n_modules, config)
+    reach = symmetric_reach(n_modules, config)
+    module = (window - 8) / 2 / reach
     # the disc weight is 1 within S/2 − 3 − 1.5 modules of the centre (mask_for)
-    return module, module * (symmetric_reach(n_modules, config) + 1.5) > size / 2 - 3
+    return module, module * (reach + 1.5) > size / 2 - 3
 
 
 def _disc_weight(x, y, cx, cy, radius, width):
