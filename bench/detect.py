@@ -9,10 +9,10 @@ full frame would take minutes on a CPU). It times the first ``detect`` call (whi
 the fine estimator) apart from the steady-state calls (best of ``--repeats``), and one
 512×512 complex FFT (complex128: detect measures in float64 when x64 is on, as here) in the
 same run, and prints the ratios detect / FFT, with a breakdown of the steady-state call into
-the coarse finder search, snapshot extraction, the fine estimator (``hpjax.estimate``) and ID
+the coarse finder search, snapshot extraction, the fine estimator (``hpjax.estimate_phase``) and ID
 decoding (each timed alone, best of ``--repeats``), and the whole call with the estimator
 replaced by its cached result ("detect outside estimate": the part that does not depend on
-``hpjax.estimate``). No thresholds.
+``hpjax.estimate_phase``). No thresholds.
 """
 
 from __future__ import annotations
@@ -48,7 +48,7 @@ def build_image(seed: int = 0):
     for (x, y, th), marker_id in zip(TRUTH, IDS, strict=True):
         ox, oy = round(x) - CROP // 2, round(y) - CROP // 2
         local = hpjax.Pose(f(x - ox), f(y - oy), f(th))
-        crop = np.asarray(hpjax.render(hpjax.HPCode(33, PERIOD, marker_id), local, camera))
+        crop = np.asarray(hpjax.render_image(hpjax.HPCode(33, PERIOD, marker_id), local, camera))
         clean[oy : oy + CROP, ox : ox + CROP] += crop
     t_render = time.perf_counter() - t
     rng = np.random.default_rng(seed)
@@ -84,7 +84,7 @@ def breakdown(image, repeats: int) -> dict[str, float]:
                                       r["pixel_period"] / 2, c.polarity)
                              for c, r in zip(codes, results, strict=True)])
     # the whole detect call with the estimator replaced by its (cached) result: everything
-    # that lies outside hpjax.estimate
+    # that lies outside hpjax.estimate_phase
     real, cache = d.estimate, []
     d.estimate = lambda *a, **k: cache[0] if cache else cache.append(real(*a, **k)) or cache[0]
     try:

@@ -1,6 +1,6 @@
 """Benchmark: the fine phase estimator on a batch of snapshots, against one 2-D FFT.
 
-``python bench/estimate.py`` times ``hpjax.estimate`` (jit-compiled ahead of time) on a batch
+``python bench/estimate.py`` times ``hpjax.estimate_phase`` (jit-compiled ahead of time) on a batch
 of 64 snapshots of ``HPCode(33, 8.0)`` at S = 256 and S = 512 px, in float32 and float64, and
 one 2-D complex FFT of a single S×S array (complex64 / complex128) in the same run. It prints
 snapshots per second and the ratios *time per snapshot / one FFT* ("snap/fft", the FFT of one
@@ -59,7 +59,7 @@ def render_snapshots(seed: int = 0):
                       rng.uniform(-np.pi, np.pi, N_POSES)], axis=-1)
     camera = hpjax.Camera((RENDER_SIZE, RENDER_SIZE), **CAMERA)
     poses = hpjax.Pose(*(jnp.asarray(truth[:, k]) for k in range(3)))
-    images = np.asarray(hpjax.render(hpjax.HPCode(33, 8.0), poses, camera))
+    images = np.asarray(hpjax.render_image(hpjax.HPCode(33, 8.0), poses, camera))
     return images, truth
 
 
@@ -88,13 +88,13 @@ def bench(images, truth, size: int, dtype: str, batch: int, repeats: int, budget
 
     start = time.perf_counter()
     # inside a jit the rough periods are traced: size the spectral windows (and the symmetric
-    # passes' window) from them here, as a user's jit must (hpjax.estimate does it itself when
+    # passes' window) from them here, as a user's jit must (hpjax.estimate_phase does it itself when
     # called with concrete periods)
     periods = np.asarray(args[2])
     config = with_band_window(hpjax.EstimatorConfig(symmetric_passes=symmetric_passes), size,
                               float(periods.min()), max_period=float(periods.max()),
                               n_modules=33)
-    est = jax.jit(lambda s, r, p: hpjax.estimate(s, r, p, n_modules=33, config=config))
+    est = jax.jit(lambda s, r, p: hpjax.estimate_phase(s, r, p, n_modules=33, config=config))
     est = est.lower(*args).compile()
     compile_s = time.perf_counter() - start
 

@@ -2,7 +2,8 @@
 
 ``python bench/render.py`` renders a batch of 64 images of 512×512 px of ``HPCode(33, 8.0)`` at
 pixel size 1 (σ_PSF = 1 px, shot and read noise, 12-bit quantisation) with one compiled call of
-``hpjax.render`` on a batched pose, and times a batched 2-D complex FFT of the same shape in the
+``hpjax.render_image`` on a batched pose, and times a batched 2-D complex FFT of the same shape
+in the
 same run, in float32 and float64. It prints images per second and the ratio of the two times
 (render / FFT), which carries over between machines better than the raw times. No thresholds.
 
@@ -56,7 +57,8 @@ def bench(dtype, batch: int, size: int, repeats: int, budget: float) -> dict:
     keys = [jax.random.key(i) for i in range(repeats)]
 
     t = time.perf_counter()
-    render = jax.jit(lambda p, k: hpjax.render(code, p, camera, k)).lower(poses, keys[0]).compile()
+    render = jax.jit(lambda p, k: hpjax.render_image(code, p, camera, k))
+    render = render.lower(poses, keys[0]).compile()
     compile_render = time.perf_counter() - t
     t_render, n_render, images = _best(render, lambda i: (poses, keys[i]), repeats, budget)
     images = np.asarray(images)

@@ -3,7 +3,7 @@
 ``python bench/sweep_memory.py`` renders ``--n`` (default 10 000) noisy 12-bit images of
 ``HPCode(17, 4.0)`` (64×64 px, float64, pixel size 1, σ_PSF = 1 px, one quadrature node per
 pixel, read noise 8 DN, random sub-pixel position and angle: small and cheap, as the point is
-the memory) and measures each with :func:`hpjax.estimate`, all inside
+the memory) and measures each with :func:`hpjax.estimate_phase`, all inside
 :func:`hpjax.sharded_map` (``--chunk`` images per ``lax.map`` step per device), so only the
 poses (inputs) and the estimates (outputs) exist for the whole sweep, never the images. It
 prints the peak resident memory of the process (``resource.getrusage``, ``ru_maxrss``) after a
@@ -56,8 +56,9 @@ def one_image(args):
     """Render one noisy image and measure it: estimated (x, y, θ) (px, rad) and status."""
     truth, rough, key = args
     code = hpjax.HPCode(N_MODULES, PERIOD)
-    img = hpjax.render(code, hpjax.Pose(*truth), hpjax.Camera((SIZE, SIZE), **CAMERA), key=key)
-    e = hpjax.estimate(img, hpjax.Pose(*rough), PERIOD, n_modules=N_MODULES)
+    camera = hpjax.Camera((SIZE, SIZE), **CAMERA)
+    img = hpjax.render_image(code, hpjax.Pose(*truth), camera, key=key)
+    e = hpjax.estimate_phase(img, hpjax.Pose(*rough), PERIOD, n_modules=N_MODULES)
     return jnp.stack([e.pose.x, e.pose.y, e.pose.theta]), e.status
 
 

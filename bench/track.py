@@ -51,7 +51,7 @@ def make_frames(n_frames: int, seed: int = 0):
     for marker_id, (x, y, th) in zip(IDS, CENTRES, strict=True):
         fx, fy = x - np.floor(x), y - np.floor(y)
         pose = hpjax.Pose(CROP // 2 + fx, CROP // 2 + fy, th)
-        crops.append(np.asarray(hpjax.render(hpjax.HPCode(33, PERIOD, marker_id), pose, cam)))
+        crops.append(np.asarray(hpjax.render_image(hpjax.HPCode(33, PERIOD, marker_id), pose, cam)))
         local.append((CROP // 2 + fx, CROP // 2 + fy))
     steps = rng.integers(-2, 3, size=(n_frames, 2, 2))
     steps[0] = 0

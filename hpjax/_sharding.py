@@ -233,11 +233,12 @@ def sharded_map(fn: Callable, inputs: Any, *, devices: int | Sequence | Mesh | N
 
 @functools.lru_cache(maxsize=32)
 def _estimate_one(n_modules: int, config):
-    from .estimate import estimate
+    from .estimate import estimate_phase
 
     def one(args):
         snap, rough, period, sign = args
-        return estimate(snap, rough, period, n_modules=n_modules, polarity=sign, config=config)
+        return estimate_phase(snap, rough, period, n_modules=n_modules, polarity=sign,
+                              config=config)
 
     return one
 
@@ -246,9 +247,10 @@ def estimate_sharded(snapshots, rough, pixel_period, *, n_modules: int = 33,
                      polarity="bright", config=None, devices: int | Sequence | Mesh | None = None,
                      mesh: Mesh | None = None, chunk: int = 16, block: int | None = None,
                      spmd: bool = False):
-    """:func:`hpjax.estimate` on a batch of snapshots, sharded over devices (:func:`sharded_map`).
+    """:func:`hpjax.estimate_phase` on a batch of snapshots, sharded over devices
+    (:func:`sharded_map`).
 
-    Same arguments and result as :func:`hpjax.estimate` for a (B, S, S) batch (px, rad; scalar
+    Same arguments and result as :func:`hpjax.estimate_phase` for a (B, S, S) batch (px, rad; scalar
     rough fields, period or polarity are broadcast; numpy fields), plus ``devices``/``mesh``,
     ``chunk`` (snapshots per ``lax.map`` step per device), ``block`` (stream a large host batch)
     and ``spmd`` of :func:`sharded_map`. Results are identical for any number of devices.

@@ -62,7 +62,7 @@ def noise_free_image(codes, poses, shape, *, pixel_size, psf_sigma, background, 
     """Noise-free signal (DN) of a scene of codes on a ``shape`` image: the renderer's model.
 
     ``background + sign·contrast·coverage``, clipped at ``saturation`` (DN, the full well) when
-    given: the image :func:`hpjax.render` draws its noise around, before quantisation.
+    given: the image :func:`hpjax.render_image` draws its noise around, before quantisation.
 
     Parameters
     ----------

@@ -454,7 +454,7 @@ def _cmd_demo(args) -> int:
     print(f"  noise: shot (gain {cam['gain']:g} e⁻/DN) + read {cam['read_noise']:g} DN, "
           f"seed {args.seed}; JAX float64 on {jax.devices()[0].platform}")
     t = time.perf_counter()
-    image = np.asarray(hpjax.render(codes, poses, camera, key=jax.random.key(args.seed)))
+    image = np.asarray(hpjax.render_image(codes, poses, camera, key=jax.random.key(args.seed)))
     t_render = time.perf_counter() - t
     write_image(path, image, bits=cam["bits"])
     print(f"  rendered in {t_render:.1f} s (first call, includes JIT compilation); wrote "
@@ -829,7 +829,7 @@ def _cmd_render(args) -> int:
                   f"0…{2**bits - 1}: the image clips", file=sys.stderr)
     key = jax.random.key(args.seed) if noisy else None
     t = time.perf_counter()
-    image = np.asarray(hpjax.render(codes, [hpjax.Pose(*p) for p in poses], camera, key=key))
+    image = np.asarray(hpjax.render_image(codes, [hpjax.Pose(*p) for p in poses], camera, key=key))
     elapsed = time.perf_counter() - t
     if bits is None:
         write_image(args.out, image.astype(np.float32))
@@ -891,11 +891,11 @@ def _cmd_export(args) -> int:
     _check_output(args.out, "--out")
     code = hpjax.HPCode(args.n_modules, args.period, args.marker_id)
     if ext == ".svg":
-        code.to_svg(args.out)
+        hpjax.mask.code_to_svg(code, args.out)
         what = "SVG in µm"
     elif ext == ".gds":
         try:
-            code.to_gds(args.out)
+            hpjax.mask.code_to_gds(code, args.out)
         except ImportError as err:
             raise UserError(_one_line(err)) from None
         what = "GDSII, 1 µm units"

@@ -239,21 +239,6 @@ class HPCode:
                check_contrast=False)
         return Path(path)
 
-    def to_svg(self, path=None, unit: str = "um") -> str:
-        """SVG of the code in physical units (one rectangle per dot-coloured module).
-
-        Returns the SVG text and writes it to ``path`` when given. See :mod:`hpjax.mask`.
-        """
-        from .mask import code_to_svg
-
-        return code_to_svg(self, path, unit=unit)
-
-    def to_gds(self, path, unit: float = 1e-6, layer: int = 1, cell: str | None = None):
-        """GDSII mask of the code through gdstk (extra ``hpjax[mask]``). See :mod:`hpjax.mask`."""
-        from .mask import code_to_gds
-
-        return code_to_gds(self, path, unit=unit, layer=layer, cell=cell)
-
 
 @functools.lru_cache(maxsize=256)
 def _dot_grid(n: int) -> np.ndarray:

@@ -6,7 +6,8 @@ measured by one jit-compiled, static-shaped step (:func:`track_step`):
 1. the rough pose of every marker is its last good pose;
 2. an S×S snapshot around it is cut on the device with ``jax.lax.dynamic_slice`` (its origin
    clamped so that it stays inside the frame) and converted to the estimator's float dtype;
-3. one batched call of the fine phase estimator (``hpjax.estimate``'s vmapped core) measures all
+3. one batched call of the fine phase estimator (``hpjax.estimate_phase``'s vmapped core)
+   measures all
    markers at once;
 4. the poses are moved back to frame coordinates and checked: a marker is *lost* when the
    estimator's status is not ok, when it moved more than a threshold since the last frame, when
@@ -25,7 +26,7 @@ comfortable): the phase method resolves the lattice position modulo one period f
 pose, so a larger step would be measured one period off (``max_jump`` flags steps above
 0.35 λ_px by default).
 
-The phase method is that of André et al., IEEE T-ASE 2022 (see ``hpjax.estimate``).
+The phase method is that of André et al., IEEE T-ASE 2022 (see ``hpjax.estimate_phase``).
 """
 
 from __future__ import annotations

@@ -3,7 +3,8 @@
 
 A 5× objective on a camera with 3.45 µm pixels (0.69 µm/px), 12-bit at 20 fps, looking at an
 N = 33 HP code (17 periods of 40 µm: 660 µm, ≈ 957 px). Every frame is the hpjax renderer's
-noise-free image of the scene (:func:`hpjax.render`) exposed through :func:`hpjax.render.expose`
+noise-free image of the scene (:func:`hpjax.render_image`) exposed through
+:func:`hpjax.render.expose`
 (shot + read noise, 12-bit quantisation), so a scene held still for many frames is rendered once.
 
 Noise model (calibrated by ``studies/noise.py`` against the published static std, Table I):
@@ -79,7 +80,7 @@ def camera(shape=SHAPE, gain: float = GAIN, read_noise: float = READ_NOISE,
 
 def signal(pose: hpjax.Pose, shape=SHAPE) -> jax.Array:
     """Noise-free image (DN, float) of the code at ``pose`` (px, rad)."""
-    return hpjax.render(code(), pose, camera(shape, noisy=False))
+    return hpjax.render_image(code(), pose, camera(shape, noisy=False))
 
 
 @jax.jit
@@ -119,7 +120,7 @@ def phase(frames, rough, chunk: int = 4, size: int = SNAPSHOT) -> np.ndarray:
     """Phase-method poses (px, rad), (n, 3), of ``frames`` (n, rows, cols) from rough poses.
 
     ``rough`` is one :class:`hpjax.Pose` for all frames or a list (one per frame). Each
-    snapshot is ``size`` px around the rough centre; :func:`hpjax.estimate` (defaults) runs on
+    snapshot is ``size`` px around the rough centre; :func:`hpjax.estimate_phase` (defaults) runs on
     batches of ``chunk`` snapshots. Rows of failed estimates (status ≠ ok) are NaN.
     """
     frames = np.asarray(frames)
@@ -141,7 +142,7 @@ def phase(frames, rough, chunk: int = 4, size: int = SNAPSHOT) -> np.ndarray:
             ry.append(float(r.y) - oy)
             rt.append(float(r.theta))
         m = len(idx)
-        est = hpjax.estimate(np.stack(snaps), hpjax.Pose(np.array(rx), np.array(ry),
+        est = hpjax.estimate_phase(np.stack(snaps), hpjax.Pose(np.array(rx), np.array(ry),
                                                            np.array(rt)),
                              np.full(m, period_px), n_modules=N_MODULES)
         ok = np.asarray(est.status) == 0

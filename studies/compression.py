@@ -158,7 +158,7 @@ def run(config: Config, progress: Callable[[int, int], None] | None = None) -> R
 
 
 def rendering_available() -> bool:
-    """True when ``hpjax.render`` and ``hpjax.detect`` exist (they are optional here)."""
+    """True when ``hpjax.render_image`` and ``hpjax.detect`` exist (they are optional here)."""
     return all(hasattr(hpjax, n) for n in ("render", "detect", "Camera", "HPCode"))
 
 
@@ -200,7 +200,7 @@ def run_rendered(
     the frames before ``contact_sample``).
     """
     if not rendering_available():
-        raise RuntimeError("run_rendered needs hpjax.render and hpjax.detect")
+        raise RuntimeError("run_rendered needs hpjax.render_image and hpjax.detect")
     cfg = Config() if config is None else config
     key = jax.random.key(cfg.seed + 1) if key is None else key
     n = cfg.rendered_steps
@@ -228,7 +228,7 @@ def run_rendered(
             hpjax.Pose(fx[i] - x0, fy[i] - y0, np.asarray(data.fixed.theta)[i]),
             hpjax.Pose(mx[i] - x0, my[i] - y0, np.asarray(data.mobile.theta)[i]),
         ]
-        img = np.asarray(hpjax.render(codes, poses, camera, key=keys[i]))
+        img = np.asarray(hpjax.render_image(codes, poses, camera, key=keys[i]))
         for mk in hpjax.detect(img, period=period):
             if mk.status == "ok" and mk.id in (1, 2):
                 p = mk.pose

@@ -8,7 +8,7 @@ A₁, 0, A₂, 0, … (each amplitude gives two steps, 0 → A and A → 0). Thr
 - finder edges: centre of the three thresholded finders (:func:`hpjax.estimate.finder_centre`);
 - centroid: background-subtracted intensity centroid of the code square
   (:func:`hpjax.estimate.centroid_centre`, placed at the finder pose);
-- phase: :func:`hpjax.estimate` on a 1024 px snapshot around the finder pose (what
+- phase: :func:`hpjax.estimate_phase` on a 1024 px snapshot around the finder pose (what
   :func:`hpjax.detect` does).
 
 A step counts as **resolved** when the two step means differ by more than 3× the within-step std

@@ -1,7 +1,8 @@
 """Static noise, linearity, resolution of the phase method (André et al. 2022, Table I, Fig. 6).
 
 Set-up of ``studies/_microscope.py`` (5× objective, 0.69 µm/px, N = 33 code of 40 µm period,
-12-bit, 20 fps); every measurement is :func:`hpjax.estimate` on a 1024 px snapshot placed by the
+12-bit, 20 fps); every measurement is :func:`hpjax.estimate_phase` on a 1024 px snapshot placed
+by the
 finders.
 
 1. **Noise model.** Camera noise alone cannot give the published std: its angle/position ratio is

@@ -1,7 +1,7 @@
 """Pose error against the number of periods, with the CRLB (André et al., T-ASE 2022, Fig. 4).
 
 For each P (5…31, odd), ``n_poses`` images of a code at a random sub-pixel position and a random
-angle, each image rendered once (hpjax renderer) and measured twice by :func:`hpjax.estimate`:
+angle, each image rendered once (hpjax renderer) and measured twice by :func:`hpjax.estimate_phase`:
 
 - **perfect**: the noise-free float image;
 - **noisy**: the same image, 12-bit, with additive white Gaussian noise of std 650 DN on the
@@ -170,10 +170,10 @@ def _sweep_one(cfg: Config, p: int):
 
     def one(args):
         truth, rough, key = args
-        img = hpjax.render(code, truth, ideal)
+        img = hpjax.render_image(code, truth, ideal)
         out = []
         for im in (img, expose(img, noisy, key)):
-            e = hpjax.estimate(im, rough, cfg.pixel_period, n_modules=code.n_modules,
+            e = hpjax.estimate_phase(im, rough, cfg.pixel_period, n_modules=code.n_modules,
                                config=patch_estimator(code.n_modules))
             out.append((jnp.stack([e.pose.x, e.pose.y, e.pose.theta]), e.pixel_period,
                         e.status))
@@ -220,8 +220,8 @@ def _refiner(cfg: Config, p: int):
 
     def one(args):
         truth, rough, key = args
-        img = hpjax.render(code, truth, noisy, key=key)
-        e = hpjax.estimate(img, rough, cfg.pixel_period, n_modules=code.n_modules,
+        img = hpjax.render_image(code, truth, noisy, key=key)
+        e = hpjax.estimate_phase(img, rough, cfg.pixel_period, n_modules=code.n_modules,
                            config=patch_estimator(code.n_modules))
         start = (e.pose.x, e.pose.y, e.pose.theta, cfg.pixel_period / e.pixel_period)
         fit, status = ml_fit(img, start, cfg, p)

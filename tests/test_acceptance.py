@@ -9,7 +9,7 @@ import jax
 import numpy as np
 import pytest
 
-from hpjax import Camera, HPCode, Pose, crlb, detect, refine, render
+from hpjax import Camera, HPCode, Pose, crlb, detect, refine, render_image
 
 
 def _poses(n, seed):
@@ -28,7 +28,7 @@ def _ideal_sweep(n_modules, period, n, seed=0, marker_id=0, n_refine=0):
     cam = Camera((512, 512), pixel_size=1.0, psf_sigma=1.0)
     errs, sizes, refined_sizes, found = [], [], [], 0
     for i, t in enumerate(_poses(n, seed)):
-        img = np.asarray(render(code, t, cam))
+        img = np.asarray(render_image(code, t, cam))
         markers = [m for m in detect(img, period=period, snapshot=256) if m.status == "ok"]
         if len(markers) == 1 and markers[0].id == marker_id:
             found += 1
@@ -66,7 +66,7 @@ def _noisy_sweep(n, seed, with_refine):
                  contrast=2000.0, read_noise=650.0, bits=12)
     errs, errs_refined, bounds, wrong_id = [], [], [], 0
     for i, t in enumerate(_poses(n, seed)):
-        img = np.asarray(render(code, t, cam, key=jax.random.key(seed * 10000 + i)))
+        img = np.asarray(render_image(code, t, cam, key=jax.random.key(seed * 10000 + i)))
         near = [m for m in detect(img, period=8.0) if m.status == "ok"
                 and np.hypot(float(m.pose.x) - float(t.x), float(m.pose.y) - float(t.y)) < 1.0]
         if len(near) != 1:

@@ -62,7 +62,7 @@ def test_scales_exactly_with_read_noise_and_contrast():
 def test_closed_form_background_entries():
     """∂μ/∂background = 1 and ∂μ/∂contrast = coverage: F_bb = N/σ², F_cc = Σ cov²/σ²."""
     b = crlb(CODE, POSE, CAM)
-    cov = np.asarray(hpjax.render(CODE, POSE, dataclasses.replace(CAM, background=0.0,
+    cov = np.asarray(hpjax.render_image(CODE, POSE, dataclasses.replace(CAM, background=0.0,
                                                                    contrast=1.0)))
     var = 0.02**2
     f = np.asarray(b.fisher)
@@ -79,7 +79,7 @@ def test_fisher_matches_finite_differences_of_render():
 
     def image(p):
         cam = dataclasses.replace(CAM, pixel_size=p[3], background=p[4], contrast=p[5])
-        return np.asarray(hpjax.render(CODE, hpjax.Pose(p[0], p[1], p[2]), cam)).ravel()
+        return np.asarray(hpjax.render_image(CODE, hpjax.Pose(p[0], p[1], p[2]), cam)).ravel()
 
     cols = []
     for j, h in enumerate(steps):
@@ -199,7 +199,7 @@ def _monte_carlo(n_images, cam, seed):
     """Std of refine's x, y, θ over ``n_images`` noisy images of one pose."""
     marker = Marker(id=0, pose=hpjax.Pose(40.35, 39.55, 0.101), pixel_size=1.001,
                     n_modules=17, polarity="bright", period=6.0)
-    clean = hpjax.render(CODE, POSE, cam)
+    clean = hpjax.render_image(CODE, POSE, cam)
     keys = jax.random.split(jax.random.key(seed), n_images)
     noisy = jax.vmap(lambda k: expose(clean, cam, k))(keys)
     est, status = [], []

@@ -5,7 +5,7 @@ import pytest
 from skimage import filters
 from skimage.io import imread
 
-from hpjax import Camera, HPCode, Pose, detect, relative_pose, render
+from hpjax import Camera, HPCode, Pose, detect, relative_pose, render_image
 from hpjax.estimate import _detect
 from hpjax.estimate._decode import sample_bilinear
 from hpjax.estimate._detect import as_gray_image
@@ -19,7 +19,7 @@ def _angle_diff(a, b):
 
 def _scene(codes, poses, shape=(512, 512), **camera):
     cam = Camera(shape, pixel_size=camera.pop("pixel_size", 1.0), psf_sigma=1.0, **camera)
-    return np.array(render(codes, poses, cam))
+    return np.array(render_image(codes, poses, cam))
 
 
 @pytest.fixture(scope="module")
@@ -87,7 +87,7 @@ def test_noisy_twelve_bit_image_is_detected():
     truth = Pose(250.3, 262.8, -0.6)
     cam = Camera((512, 512), pixel_size=1.0, psf_sigma=1.0, background=1000.0, contrast=2000.0,
                  read_noise=650.0, bits=12)
-    img = np.asarray(render(code, truth, cam, key=__import__("jax").random.key(3)))
+    img = np.asarray(render_image(code, truth, cam, key=__import__("jax").random.key(3)))
     (m,) = detect(img.astype(np.uint16), period=8.0)
     assert m.status == "ok" and m.id == 77
     assert abs(float(m.pose.x) - float(truth.x)) < 0.1  # CRLB ≈ 0.016 px here
@@ -164,7 +164,7 @@ def _pasted(codes, poses, shape, crop=400, background=300.0, contrast=1500.0):
     for code, p in zip(codes, poses, strict=True):
         ox, oy = round(float(p.x)) - crop // 2, round(float(p.y)) - crop // 2
         local = Pose(float(p.x) - ox, float(p.y) - oy, float(p.theta))
-        img[oy : oy + crop, ox : ox + crop] += np.asarray(render(code, local, cam))
+        img[oy : oy + crop, ox : ox + crop] += np.asarray(render_image(code, local, cam))
     return img
 
 

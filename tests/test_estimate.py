@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import hpjax
-from hpjax import Camera, HPCode, Pose, estimate, render
+from hpjax import Camera, HPCode, Pose, estimate_phase, render_image
 from hpjax.estimate import STATUS_NAMES, EstimatorConfig
 
 S = 128
@@ -18,7 +18,7 @@ def _batch(code, n, *, seed=0, psf=1.0, spread=3.0, size=S):
     xs = size / 2 + rng.uniform(-spread, spread, n)
     ys = size / 2 + rng.uniform(-spread, spread, n)
     th = rng.uniform(-np.pi, np.pi, n)
-    imgs = render(code, Pose(jnp.asarray(xs), jnp.asarray(ys), jnp.asarray(th)), cam)
+    imgs = render_image(code, Pose(jnp.asarray(xs), jnp.asarray(ys), jnp.asarray(th)), cam)
     rough = Pose(xs + rng.normal(0, 0.3, n), ys + rng.normal(0, 0.3, n),
                  th + rng.normal(0, 0.01, n))
     return imgs, rough, (xs, ys, th)
@@ -44,7 +44,7 @@ def test_ideal_accuracy(ideal):
     """Ideal images at the smallest period, 4 px (S = 128): measured ≈ 4e-6 px std, 8e-6 px max
     (≈ 2e-7 px at 8 px, see test_detect); the acceptance bar is 1e-4 px std, 3e-4 px max."""
     code, imgs, rough, truth = ideal
-    est = estimate(imgs, rough, np.full(12, 4.0 * 1.04), n_modules=code.n_modules)
+    est = estimate_phase(imgs, rough, np.full(12, 4.0 * 1.04), n_modules=code.n_modules)
     assert np.all(np.asarray(est.status) == 0)
     dx, dy, dth, dp = _errors(est, truth, 4.0)
     assert np.std(dx) < 2e-5 and np.std(dy) < 2e-5
@@ -60,8 +60,8 @@ def test_asymmetric_content_does_not_bias(marker_id):
     3.2e-7 px max for ID 0, 1.05e-6 px for ID 511, whose ID row reaches the mask's outer tail)."""
     code = HPCode(33, 8.0, marker_id)
     imgs, rough, truth = _batch(code, 4, seed=3, size=256)
-    dx, dy, *_ = _errors(estimate(imgs, rough, np.full(4, 8.0), n_modules=33), truth, 8.0)
-    one_pass = estimate(imgs, rough, np.full(4, 8.0), n_modules=33,
+    dx, dy, *_ = _errors(estimate_phase(imgs, rough, np.full(4, 8.0), n_modules=33), truth, 8.0)
+    one_pass = estimate_phase(imgs, rough, np.full(4, 8.0), n_modules=33,
                         config=EstimatorConfig(symmetric_passes=0))
     dx1, dy1, *_ = _errors(one_pass, truth, 8.0)
     assert np.max(np.abs(np.r_[dx, dy])) < 1.5e-6
@@ -72,7 +72,7 @@ def test_smallest_period_symmetric_bias():
     """At the smallest period, 4 px (2 px modules), the sampled mask is least symmetric."""
     code = HPCode(33, 4.0, 511)
     imgs, rough, truth = _batch(code, 4, seed=3)
-    dx, dy, *_ = _errors(estimate(imgs, rough, np.full(4, 4.0), n_modules=33), truth, 4.0)
+    dx, dy, *_ = _errors(estimate_phase(imgs, rough, np.full(4, 4.0), n_modules=33), truth, 4.0)
     # measured 6.6e-5 (7.1e-5 for ID 0); the acceptance bar, at 5 px and up, is 3e-4 max
     # (2.3e-5 measured at 5 px)
     assert np.max(np.abs(np.r_[dx, dy])) < 1e-4
@@ -83,7 +83,7 @@ def test_period_range():
     for period, tol in ((4.0, 1e-4), (32.0, 1e-4)):
         code = HPCode(33, period)
         imgs, rough, truth = _batch(code, 2, seed=1)
-        est = estimate(imgs, rough, np.full(2, period * 0.9), n_modules=33)
+        est = estimate_phase(imgs, rough, np.full(2, period * 0.9), n_modules=33)
         dx, dy, dth, dp = _errors(est, truth, period)
         assert np.all(np.asarray(est.status) == 0), period
         assert np.max(np.abs(np.r_[dx, dy])) < tol, (period, dx, dy)
@@ -94,8 +94,8 @@ def test_polarity_and_odd_centre():
     for n in (33, 31):
         code = HPCode(n, 4.0)
         imgs, rough, truth = _batch(code, 2, seed=2)
-        bright = estimate(imgs, rough, np.full(2, 4.0), n_modules=n)
-        dark = estimate(1.0 - imgs, rough, np.full(2, 4.0), n_modules=n, polarity="dark")
+        bright = estimate_phase(imgs, rough, np.full(2, 4.0), n_modules=n)
+        dark = estimate_phase(1.0 - imgs, rough, np.full(2, 4.0), n_modules=n, polarity="dark")
         for est in (bright, dark):
             dx, dy, *_ = _errors(est, truth, 4.0)
             assert np.max(np.abs(np.r_[dx, dy])) < 1.5e-4
@@ -104,7 +104,7 @@ def test_polarity_and_odd_centre():
 
 def test_per_direction_figures(ideal):
     code, imgs, rough, truth = ideal
-    est = estimate(imgs[:2], Pose(rough.x[:2], rough.y[:2], rough.theta[:2]), np.full(2, 4.0),
+    est = estimate_phase(imgs[:2], Pose(rough.x[:2], rough.y[:2], rough.theta[:2]), np.full(2, 4.0),
                    n_modules=33)
     for name in ("period_u", "period_v"):
         np.testing.assert_allclose(np.asarray(getattr(est, name)), 4.0, rtol=3e-4)
@@ -119,11 +119,12 @@ def test_per_direction_figures(ideal):
 def test_vmap_equals_single_and_jit(ideal):
     code, imgs, rough, truth = ideal
     r = Pose(rough.x[:2], rough.y[:2], rough.theta[:2])
-    batch = estimate(imgs[:2], r, np.full(2, 4.0), n_modules=33)
-    one = estimate(imgs[1], Pose(rough.x[1], rough.y[1], rough.theta[1]), 4.0, n_modules=33)
+    batch = estimate_phase(imgs[:2], r, np.full(2, 4.0), n_modules=33)
+    one = estimate_phase(imgs[1], Pose(rough.x[1], rough.y[1], rough.theta[1]), 4.0, n_modules=33)
     np.testing.assert_allclose(float(one.pose.x), float(batch.pose.x[1]), atol=1e-9)
     np.testing.assert_allclose(float(one.pose.theta), float(batch.pose.theta[1]), atol=1e-11)
-    looped = jax.vmap(lambda im, x, y, t: estimate(im, Pose(x, y, t), 4.0, n_modules=33).pose.x)
+    looped = jax.vmap(
+        lambda im, x, y, t: estimate_phase(im, Pose(x, y, t), 4.0, n_modules=33).pose.x)
     np.testing.assert_allclose(np.asarray(looped(imgs[:2], r.x, r.y, r.theta)),
                                np.asarray(batch.pose.x), atol=1e-9)
 
@@ -136,7 +137,7 @@ def test_gradient_wrt_pixels_matches_finite_differences(ideal):
     r = Pose(rough.x[0], rough.y[0], rough.theta[0])
 
     def f(im):
-        e = estimate(im, r, 4.0, n_modules=33)
+        e = estimate_phase(im, r, 4.0, n_modules=33)
         return jnp.stack([e.pose.x, e.pose.y, e.pose.theta, e.pixel_period])
 
     direction = jax.random.normal(jax.random.key(0), img.shape, img.dtype) * 1e-2
@@ -153,7 +154,7 @@ def test_gradient_wrt_pixels_matches_finite_differences(ideal):
 def test_float32(ideal):
     """float32 snapshots give float32 poses within ≈ 2e-5 px (documented figure)."""
     code, imgs, rough, truth = ideal
-    est = estimate(imgs[:4].astype(jnp.float32),
+    est = estimate_phase(imgs[:4].astype(jnp.float32),
                    Pose(rough.x[:4], rough.y[:4], rough.theta[:4]), np.full(4, 4.0),
                    n_modules=33)
     assert est.pose.x.dtype == jnp.float32
@@ -165,7 +166,7 @@ def test_bad_elements_get_a_status_not_an_exception(ideal):
     code, imgs, rough, truth = ideal
     bad = jnp.stack([imgs[0], jnp.zeros_like(imgs[0]), imgs[1].at[3, 3].set(jnp.nan),
                      jax.random.normal(jax.random.key(1), imgs[0].shape)])
-    est = estimate(bad, Pose(rough.x[:4], rough.y[:4], rough.theta[:4]), np.full(4, 4.0),
+    est = estimate_phase(bad, Pose(rough.x[:4], rough.y[:4], rough.theta[:4]), np.full(4, 4.0),
                    n_modules=33)
     status = [STATUS_NAMES[int(s)] for s in np.asarray(est.status)]
     assert status[0] == "ok"
@@ -174,9 +175,9 @@ def test_bad_elements_get_a_status_not_an_exception(ideal):
 
 def test_input_validation():
     with pytest.raises(ValueError, match="snapshots"):
-        estimate(np.zeros((8, 9)), Pose(4.0, 4.0, 0.0), 4.0)
+        estimate_phase(np.zeros((8, 9)), Pose(4.0, 4.0, 0.0), 4.0)
     with pytest.raises(ValueError, match="polarity"):
-        estimate(np.zeros((16, 16)), Pose(8.0, 8.0, 0.0), 4.0, polarity="grey")
+        estimate_phase(np.zeros((16, 16)), Pose(8.0, 8.0, 0.0), 4.0, polarity="grey")
     assert hpjax.EstimatorConfig is EstimatorConfig
 
 
@@ -219,10 +220,10 @@ def test_first_pass_fundamentals_alone_same_poses(ideal):
     poses on ideal images (the second pass fits all four from the whole windows either way)."""
     code, imgs, rough, truth = ideal
     r = Pose(rough.x[:4], rough.y[:4], rough.theta[:4])
-    fast = estimate(imgs[:4], r, np.full(4, 4.0), n_modules=33)
+    fast = estimate_phase(imgs[:4], r, np.full(4, 4.0), n_modules=33)
     for config in (EstimatorConfig(first_pass_diagonals=True),
                    EstimatorConfig(first_pass_sigmas=None)):
-        full = estimate(imgs[:4], r, np.full(4, 4.0), n_modules=33, config=config)
+        full = estimate_phase(imgs[:4], r, np.full(4, 4.0), n_modules=33, config=config)
         np.testing.assert_allclose(np.asarray(fast.pose.x), np.asarray(full.pose.x), atol=2e-6)
         np.testing.assert_allclose(np.asarray(fast.pose.y), np.asarray(full.pose.y), atol=2e-6)
         np.testing.assert_allclose(np.asarray(fast.pose.theta), np.asarray(full.pose.theta),
@@ -247,12 +248,12 @@ def test_symmetric_window_same_poses_and_its_period_limit(ideal):
     assert with_band_window(auto, 256, 8.0, max_period=8.0).symmetric_window == 208
     assert with_band_window(auto, 256, 8.0).symmetric_window is None
     r = Pose(rough.x[:4], rough.y[:4], rough.theta[:4])
-    window = estimate(imgs[:4], r, np.full(4, 4.0), n_modules=33)
-    whole = estimate(imgs[:4], r, np.full(4, 4.0), n_modules=33,
+    window = estimate_phase(imgs[:4], r, np.full(4, 4.0), n_modules=33)
+    whole = estimate_phase(imgs[:4], r, np.full(4, 4.0), n_modules=33,
                      config=EstimatorConfig(symmetric_window=S))
     for a, b in ((window.pose.x, whole.pose.x), (window.pose.y, whole.pose.y)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-9)
-    small = estimate(imgs[:4], r, np.full(4, 4.0), n_modules=33,
+    small = estimate_phase(imgs[:4], r, np.full(4, 4.0), n_modules=33,
                      config=EstimatorConfig(symmetric_window=64))  # serves modules ≤ 1.4 px
     assert [STATUS_NAMES[int(k)] for k in np.asarray(small.status)] == ["period-range"] * 4
     with pytest.raises(ValueError, match="symmetric_window"):

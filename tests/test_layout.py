@@ -274,7 +274,9 @@ def test_dot_patch_rejects_id_and_bad_period_and_bitmaps():
         DotPatch.from_modules(bad)
     with pytest.raises(ValueError):
         DotPatch.from_modules(HPCode(17).modules)  # finders are not a dot patch
-    assert "<rect" in p.to_svg()  # exports like an HP code
+    from hpjax.mask import code_to_svg
+
+    assert "<rect" in code_to_svg(p)  # exports like an HP code
 
 
 def test_dot_patch_renders_mass_and_centroid():
@@ -287,12 +289,12 @@ def test_dot_patch_renders_mass_and_centroid():
     p = hpjax.DotPatch(9, 5.0)  # 25 dots of 2.5 × 2.5 px at pixel size 1
     cam = hpjax.Camera((48, 48), pixel_size=1.0, psf_sigma=1.0, contrast=1.0)
     pose = hpjax.Pose(23.37, 24.81, 0.3)
-    img = np.asarray(hpjax.render(p, pose, cam))
+    img = np.asarray(hpjax.render_image(p, pose, cam))
     assert img.sum() == pytest.approx(25 * 2.5**2, rel=1e-9)
     yy, xx = np.indices(img.shape)
     assert (xx * img).sum() / img.sum() == pytest.approx(23.37, abs=1e-9)
     assert (yy * img).sum() / img.sum() == pytest.approx(24.81, abs=1e-9)
-    assert float(jnp.max(jnp.abs(hpjax.render(p, pose, cam) - img))) == 0.0
+    assert float(jnp.max(jnp.abs(hpjax.render_image(p, pose, cam) - img))) == 0.0
 
 
 def test_dot_patch_crlb_matches_finite_difference_fisher():
@@ -309,7 +311,8 @@ def test_dot_patch_crlb_matches_finite_difference_fisher():
     h = 1e-4
 
     def img(x=x, y=y, th=th, **kw):
-        return np.asarray(hpjax.render(p, hpjax.Pose(x, y, th), dataclasses.replace(cam, **kw)))
+        pose = hpjax.Pose(x, y, th)
+        return np.asarray(hpjax.render_image(p, pose, dataclasses.replace(cam, **kw)))
 
     cols = [(img(x=x + h) - img(x=x - h)) / (2 * h), (img(y=y + h) - img(y=y - h)) / (2 * h),
             (img(th=th + h) - img(th=th - h)) / (2 * h),

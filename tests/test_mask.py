@@ -155,7 +155,7 @@ def test_hpcode_exports(tmp_path):
     from skimage.io import imread
 
     code = HPCode(33, 1.0, 300)
-    svg = code.to_svg(tmp_path / "c.svg")
+    svg = code_to_svg(code, tmp_path / "c.svg")
     assert svg_to_code(svg) == code
     assert (tmp_path / "c.svg").is_file()
 
@@ -166,5 +166,5 @@ def test_hpcode_exports(tmp_path):
     np.testing.assert_array_equal(modules, code.modules)
 
     pytest.importorskip("gdstk")
-    gds = code.to_gds(tmp_path / "c.gds")
+    gds = code_to_gds(code, tmp_path / "c.gds")
     assert gds_to_code(gds) == code

@@ -27,7 +27,7 @@ def _marker(pose, pixel_size=1.0, *, dx=0.05, dy=-0.05, dth=1e-3, ds=1e-3, **kw)
 
 @pytest.fixture(scope="module")
 def clean_image():
-    return hpjax.render(CODE, TRUE, CAM)
+    return hpjax.render_image(CODE, TRUE, CAM)
 
 
 def _errors(mk, truth, pixel_size=1.0):
@@ -65,7 +65,7 @@ def test_psf_sigma_misspecified_is_fitted(clean_image):
 
 def test_pixel_aperture_mismatch_small_bias():
     # the image integrates the pixel aperture with 2×2 Gauss–Legendre nodes, the model with 4×4
-    img = hpjax.render(CODE, TRUE, dataclasses.replace(CAM, quadrature=2))
+    img = hpjax.render_image(CODE, TRUE, dataclasses.replace(CAM, quadrature=2))
     (out,) = refine(img, [_marker(TRUE)], CAM)
     ex, ey, eth, es = _errors(out, TRUE)
     assert out.quality["refine_status"] == "converged"
@@ -75,8 +75,8 @@ def test_pixel_aperture_mismatch_small_bias():
 
 def test_non_gaussian_psf_small_bias():
     # a PSF that is a mixture of two Gaussians (σ = 0.9, 1.1 px): not in the model family
-    img = 0.5 * (hpjax.render(CODE, TRUE, dataclasses.replace(CAM, psf_sigma=0.9))
-                 + hpjax.render(CODE, TRUE, dataclasses.replace(CAM, psf_sigma=1.1)))
+    img = 0.5 * (hpjax.render_image(CODE, TRUE, dataclasses.replace(CAM, psf_sigma=0.9))
+                 + hpjax.render_image(CODE, TRUE, dataclasses.replace(CAM, psf_sigma=1.1)))
     (out,) = refine(img, [_marker(TRUE)], CAM)
     ex, ey, eth, es = _errors(out, TRUE)
     assert out.quality["refine_status"] == "converged"
@@ -86,7 +86,7 @@ def test_non_gaussian_psf_small_bias():
 
 def test_noisy_image_weights_and_chi2(clean_image):
     cam = dataclasses.replace(CAM, read_noise=0.02)
-    img = hpjax.render(CODE, TRUE, cam, key=jax.random.key(7))
+    img = hpjax.render_image(CODE, TRUE, cam, key=jax.random.key(7))
     (out,) = refine(img, [_marker(TRUE)], cam)
     q = out.quality
     assert q["refine_status"] == "converged"
@@ -120,7 +120,7 @@ def test_non_finite_pixels(clean_image):
 
 def test_border_and_passthrough():
     pose = hpjax.Pose(12.0, 40.0, 0.05)  # code half-width 26 px: cut by the left border
-    img = hpjax.render(CODE, pose, CAM)
+    img = hpjax.render_image(CODE, pose, CAM)
     near = _marker(pose)
     weak = dataclasses.replace(_marker(pose), status="weak-signal")
     before = _TRACES[0]
@@ -131,7 +131,7 @@ def test_border_and_passthrough():
     assert _TRACES[0] == before  # nothing was fitted or compiled
     assert refine(img, [], CAM) == []
     # the same code reported twice: each copy masks the other, neither is fitted
-    twice = refine(hpjax.render(CODE, TRUE, CAM), [_marker(TRUE), _marker(TRUE)], CAM)
+    twice = refine(hpjax.render_image(CODE, TRUE, CAM), [_marker(TRUE), _marker(TRUE)], CAM)
     assert [m.quality["refine_status"] for m in twice] == ["overlap", "overlap"]
     assert _TRACES[0] == before
 
@@ -143,7 +143,7 @@ def test_two_code_scene_one_compilation():
                        contrast=0.6)
 
     def run(poses, ds=1e-3):
-        img = hpjax.render(codes, poses, cam)
+        img = hpjax.render_image(codes, poses, cam)
         mks = [_marker(p, id=c.marker_id, polarity="dark", dx=0.04 * (-1) ** k, ds=ds)
                for k, (c, p) in enumerate(zip(codes, poses, strict=True))]
         return refine(img, mks, cam)
@@ -166,7 +166,7 @@ def test_two_code_scene_one_compilation():
 
 def test_unknown_id_is_masked():
     code = hpjax.HPCode(17, 6.0, 1)  # the image shows ID 1; the marker's ID is unknown (−1)
-    img = hpjax.render(code, TRUE, CAM)
+    img = hpjax.render_image(code, TRUE, CAM)
     (out,) = refine(img, [_marker(TRUE, id=-1)], CAM)
     ex, ey, _, es = _errors(out, TRUE)
     assert out.quality["refine_status"] == "converged"
@@ -180,7 +180,7 @@ def test_grid_code_matches_renderer():
     pose = hpjax.Pose(jnp.asarray(40.3), jnp.asarray(39.6), jnp.asarray(0.1))
     ours = noise_free_image((grid,), (pose,), SHAPE, pixel_size=1.0, psf_sigma=1.0,
                             background=0.2, contrast=0.6, sign=1.0, quadrature=4, reaches=(None,))
-    ref = hpjax.render(code, pose, CAM)
+    ref = hpjax.render_image(code, pose, CAM)
     np.testing.assert_allclose(ours, ref, rtol=0, atol=1e-12)
 
 
@@ -205,7 +205,7 @@ PCAM = hpjax.Camera((48, 48), pixel_size=1.0, psf_sigma=1.0, background=100.0, c
 
 
 def test_finder_less_patch_via_codes():
-    img = hpjax.render(PATCH, PTRUE, PCAM)
+    img = hpjax.render_image(PATCH, PTRUE, PCAM)
     mk = _marker(PTRUE, n_modules=9, period=5.0)
     (out,) = refine(img, [mk], PCAM, codes=[PATCH])
     assert out.quality["refine_status"] == "converged"
@@ -230,7 +230,7 @@ def test_refine_batch_noisy_std_is_the_crlb():
     one-image call gives the batched result."""
     cam = dataclasses.replace(PCAM, read_noise=20.0, bits=12)
     truth = hpjax.Pose(jnp.array([23.6, 24.3]), jnp.array([24.2, 23.9]), jnp.array([0.4, -1.2]))
-    imgs = hpjax.render(PATCH, truth, cam, key=jax.random.key(3))
+    imgs = hpjax.render_image(PATCH, truth, cam, key=jax.random.key(3))
     start = hpjax.Pose(truth.x + 0.05, truth.y - 0.04, truth.theta + 2e-3)
     before = _TRACES[0]
     res = refine_batch(imgs, PATCH, start, 1.001, cam, fit_psf=False)
@@ -273,14 +273,14 @@ def test_refine_batch_host_errors():
 @pytest.mark.slow
 def test_float32():
     cam = hpjax.Camera(SHAPE, psf_sigma=1.0, background=0.2, contrast=0.6, read_noise=0.02)
-    img = hpjax.render(CODE, TRUE, cam, key=jax.random.key(1))
+    img = hpjax.render_image(CODE, TRUE, cam, key=jax.random.key(1))
     ref = refine(img, [_marker(TRUE)], cam)[0]
     (out,) = refine(img.astype(jnp.float32), [_marker(TRUE)], cam)  # fitted in float64 (x64)
     assert out.quality["refine_status"] == "converged"
     assert abs(float(out.pose.x) - float(ref.pose.x)) < 1e-6
     with jax.enable_x64(False):  # float32 throughout
         cam32 = hpjax.Camera(SHAPE, psf_sigma=1.0, background=0.2, contrast=0.6)
-        clean = hpjax.render(CODE, TRUE, cam32)
+        clean = hpjax.render_image(CODE, TRUE, cam32)
         noisy = clean + 0.02 * jax.random.normal(jax.random.key(1), SHAPE)
         assert clean.dtype == jnp.float32
         (ideal,) = refine(clean, [_marker(TRUE)], cam32)

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from hpjax import Camera, DotPatch, HPCode, Pose, render
+from hpjax import Camera, DotPatch, HPCode, Pose, render_image
 from hpjax.render import _optics
 
 CODE = HPCode(17, period=6.0)
@@ -61,7 +61,7 @@ def test_fidelity_default_quadrature(sigma):
     def image(**kw):
         cam = Camera((48, 48), pixel_size=1.0, psf_sigma=sigma, background=background,
                      contrast=contrast, **kw)
-        return np.asarray(render(CODE, poses, cam))
+        return np.asarray(render_image(CODE, poses, cam))
 
     ref = image(quadrature=16)
     if sigma == 0.5:
@@ -160,8 +160,8 @@ def test_render_window_equals_whole_grid_path():
     """``render`` under a trace of psf_sigma (as under grad) uses the whole grid: same image."""
     pose = _pose(23.7, 24.2, 0.3)
     cam = lambda s: Camera((48, 48), pixel_size=1.0, psf_sigma=s, contrast=100.0)
-    local = render(CODE, pose, cam(1.0))
-    whole = jax.jit(lambda s: render(CODE, pose, cam(s)))(1.0)
+    local = render_image(CODE, pose, cam(1.0))
+    whole = jax.jit(lambda s: render_image(CODE, pose, cam(s)))(1.0)
     assert float(jnp.abs(local - whole).max()) / 100.0 <= 1e-9
 
 
@@ -213,7 +213,7 @@ def test_no_pixel_locking(sigma, size, th0):
     )
     cam = Camera((size, size), pixel_size=1.0, psf_sigma=sigma, background=background,
                  contrast=500.0)
-    imgs = np.asarray(render(CODE, poses, cam)) - background
+    imgs = np.asarray(render_image(CODE, poses, cam)) - background
     # nothing of the code reaches the image border
     assert np.abs(imgs[:, [0, -1], :]).max() < 1e-6 and np.abs(imgs[:, :, [0, -1]]).max() < 1e-6
     cx, cy, phi = _moments(imgs)
@@ -250,7 +250,7 @@ WEIGHTS = np.random.default_rng(7).normal(size=GRAD_SHAPE)
 def _loss(p, bits=None):
     cam = Camera(GRAD_SHAPE, pixel_size=p["pixel_size"], psf_sigma=p["psf_sigma"],
                  background=100.0, contrast=p["contrast"], bits=bits)
-    img = render(CODE, Pose(p["x"], p["y"], p["theta"]), cam)
+    img = render_image(CODE, Pose(p["x"], p["y"], p["theta"]), cam)
     return jnp.sum(img * WEIGHTS)
 
 
@@ -298,10 +298,10 @@ def test_noisy_gradient_is_finite():
     y, theta = jnp.asarray(24.3), jnp.asarray(0.2)
 
     def loss(x):
-        return jnp.sum(render(CODE, Pose(x, y, theta), cam, key) * WEIGHTS)
+        return jnp.sum(render_image(CODE, Pose(x, y, theta), cam, key) * WEIGHTS)
 
     x = jnp.asarray(-10.4)  # the code covers the left half of the image only
-    ideal = render(CODE, Pose(x, y, theta), Camera((48, 48), pixel_size=1.0, psf_sigma=1.0))
+    ideal = render_image(CODE, Pose(x, y, theta), Camera((48, 48), pixel_size=1.0, psf_sigma=1.0))
     assert float(jnp.min(ideal)) == 0.0 and float(jnp.max(ideal)) > 0.9
     g = float(jax.grad(loss)(x))
     assert np.isfinite(g) and g != 0.0
@@ -318,7 +318,7 @@ FLAT_VAR = 5.0**2 + 1000.0 / 2.0  # read σ² + signal/gain (DN²)
 
 def _flat(shape=(1000, 1000), seed=0, **kw):
     cam = Camera(shape, pixel_size=1.0, **{**FLAT, **kw})
-    return np.asarray(render(CODE, FAR, cam, key=jax.random.key(seed)))
+    return np.asarray(render_image(CODE, FAR, cam, key=jax.random.key(seed)))
 
 
 def _check_mean_var(img, mean, var):
@@ -371,17 +371,17 @@ def test_noise_only_with_key_and_reproducible():
     noisy = Camera((48, 48), pixel_size=1.0, background=50.0, contrast=400.0, gain=2.0,
                    read_noise=3.0)
     ideal = Camera((48, 48), pixel_size=1.0, psf_sigma=1.0, background=50.0, contrast=400.0)
-    clean = render(CODE, pose, noisy)
-    assert np.array_equal(np.asarray(clean), np.asarray(render(CODE, pose, ideal)))
+    clean = render_image(CODE, pose, noisy)
+    assert np.array_equal(np.asarray(clean), np.asarray(render_image(CODE, pose, ideal)))
     k1, k2 = jax.random.key(1), jax.random.key(2)
-    a, b = render(CODE, pose, noisy, k1), render(CODE, pose, noisy, key=k1)
+    a, b = render_image(CODE, pose, noisy, k1), render_image(CODE, pose, noisy, key=k1)
     assert np.array_equal(np.asarray(a), np.asarray(b))
-    c = np.asarray(render(CODE, pose, noisy, k2))
+    c = np.asarray(render_image(CODE, pose, noisy, k2))
     assert np.mean(np.asarray(a) != c) > 0.99
-    raw = np.asarray(render(CODE, pose, noisy, jax.random.PRNGKey(1)))  # legacy keys work too
+    raw = np.asarray(render_image(CODE, pose, noisy, jax.random.PRNGKey(1)))  # legacy keys work too
     assert not np.array_equal(raw, np.asarray(clean))
     # a batch drawn with one key gets different noise in every image
-    batch = np.asarray(render(CODE, _pose([23.6, 23.6], [24.1, 24.1], [0.2, 0.2]), noisy, k1))
+    batch = np.asarray(render_image(CODE, _pose([23.6, 23.6], [24.1, 24.1], [0.2, 0.2]), noisy, k1))
     assert batch.shape == (2, 48, 48) and np.mean(batch[0] != batch[1]) > 0.99
 
 
@@ -397,21 +397,21 @@ def test_vmap_equals_loop_in_one_compilation():
     ths = rng.uniform(-np.pi, np.pi, 64)
     poses = _pose(xs, ys, ths)
     with count_compiles() as compiled:
-        batch = jax.vmap(lambda p: render(CODE, p, cam))(poses)
+        batch = jax.vmap(lambda p: render_image(CODE, p, cam))(poses)
         batch.block_until_ready()
     assert len(compiled) == 1
     assert batch.shape == (64, 40, 44)
     with count_compiles() as compiled:  # Python floats: still one compilation for all 64
-        loop = np.stack([np.asarray(render(CODE, Pose(float(x), float(y), float(t)), cam))
+        loop = np.stack([np.asarray(render_image(CODE, Pose(float(x), float(y), float(t)), cam))
                          for x, y, t in zip(xs, ys, ths, strict=True)])
     assert len(compiled) == 1
     assert np.abs(np.asarray(batch) - loop).max() / 300.0 <= 1e-14  # rounding: ~30 ulps
-    batched = render(CODE, poses, cam)  # Pose fields of shape (B,)
+    batched = render_image(CODE, poses, cam)  # Pose fields of shape (B,)
     assert batched.shape == (64, 40, 44)
     # the batched path splits the pixels into smaller chunks (memory): a few ulps apart
     assert np.abs(np.asarray(batched) - np.asarray(batch)).max() / 300.0 <= 1e-12
     with count_compiles() as compiled:  # new values, same shapes: no new compilation
-        render(CODE, _pose(xs + 0.1, ys, ths), cam).block_until_ready()
+        render_image(CODE, _pose(xs + 0.1, ys, ths), cam).block_until_ready()
     assert len(compiled) == 0
 
 
@@ -425,21 +425,22 @@ def _two_code_camera(**kw):
 
 def test_two_code_scene_is_sum_of_coverages():
     pa, pb = _pose(20.2, 23.7, 0.2), _pose(58.6, 24.1, -0.4)
-    scene = render([CODE, CODE_B], [pa, pb], _two_code_camera(background=10.0, contrast=300.0))
-    cov_a = render(CODE, pa, _two_code_camera())
-    cov_b = render(CODE_B, pb, _two_code_camera())
+    camera = _two_code_camera(background=10.0, contrast=300.0)
+    scene = render_image([CODE, CODE_B], [pa, pb], camera)
+    cov_a = render_image(CODE, pa, _two_code_camera())
+    cov_b = render_image(CODE_B, pb, _two_code_camera())
     assert float(cov_a.max()) > 0.9 and float(cov_b.max()) > 0.9
     expected = 10.0 + 300.0 * (cov_a + cov_b)
     assert float(jnp.abs(scene - expected).max()) <= 1e-9
     # a tuple works as well as a list
-    same = render((CODE, CODE_B), (pa, pb), _two_code_camera(background=10.0, contrast=300.0))
+    same = render_image((CODE, CODE_B), (pa, pb), _two_code_camera(background=10.0, contrast=300.0))
     assert float(jnp.abs(same - scene).max()) == 0.0
 
 
 def test_dark_polarity():
     pose = _pose(20.2, 23.7, 0.2)
-    cov = render(CODE, pose, _two_code_camera())
-    dark = render(CODE, pose, _two_code_camera(polarity="dark", background=400.0,
+    cov = render_image(CODE, pose, _two_code_camera())
+    dark = render_image(CODE, pose, _two_code_camera(polarity="dark", background=400.0,
                                                contrast=300.0))
     assert float(jnp.abs(dark - (400.0 - 300.0 * cov)).max()) <= 1e-9
 
@@ -450,16 +451,16 @@ def test_float32():
     cam32 = Camera((48, 48), pixel_size=f32(1.0), psf_sigma=f32(1.0),
                    **{k: f32(v) for k, v in kw.items()})
     cam64 = Camera((48, 48), pixel_size=1.0, psf_sigma=1.0, **kw)
-    img32 = render(CODE, _pose(23.3, 24.6, 0.4, f32), cam32)
-    img64 = render(CODE, _pose(23.3, 24.6, 0.4), cam64)
+    img32 = render_image(CODE, _pose(23.3, 24.6, 0.4, f32), cam32)
+    img64 = render_image(CODE, _pose(23.3, 24.6, 0.4), cam64)
     assert img32.dtype == jnp.float32 and img64.dtype == jnp.float64
     err = float(jnp.abs(img32.astype(jnp.float64) - img64).max()) / 250.0
     assert err <= 1e-5
     noisy = Camera((48, 48), pixel_size=f32(1.0), psf_sigma=f32(1.0), background=f32(10.0),
                    contrast=f32(250.0), gain=f32(2.0), read_noise=f32(3.0), bits=12)
-    img = render(CODE, _pose(23.3, 24.6, 0.4, f32), noisy, jax.random.key(0))
+    img = render_image(CODE, _pose(23.3, 24.6, 0.4, f32), noisy, jax.random.key(0))
     assert img.dtype == jnp.float32
-    g = jax.grad(lambda x: jnp.sum(render(CODE, Pose(x, f32(24.6), f32(0.4)), cam32)
+    g = jax.grad(lambda x: jnp.sum(render_image(CODE, Pose(x, f32(24.6), f32(0.4)), cam32)
                                    * WEIGHTS.astype(np.float32)))(f32(23.3))
     assert g.dtype == jnp.float32 and np.isfinite(float(g))
 
@@ -472,11 +473,11 @@ def test_bad_input():
     cam = Camera((32, 32))
     p = _pose(16.0, 16.0, 0.0)
     with pytest.raises(ValueError):
-        render([CODE, CODE_B], [p], cam)
+        render_image([CODE, CODE_B], [p], cam)
     with pytest.raises(ValueError):
-        render([CODE], [p, p], cam)
+        render_image([CODE], [p, p], cam)
     with pytest.raises(ValueError):
-        render([], [], cam)
+        render_image([], [], cam)
     for bad in (0.0, -1.0, float("nan")):
         with pytest.raises(ValueError):
             Camera((32, 32), pixel_size=bad)

@@ -73,9 +73,9 @@ def test_estimate_sharded_matches_estimate():
     camera = hpjax.Camera((96, 96), pixel_size=1.0, psf_sigma=1.0)
     truth = hpjax.Pose(jnp.array([47.3, 48.1, 47.8]), jnp.array([48.2, 47.6, 47.9]),
                        jnp.array([0.1, -0.7, 2.5]))
-    snaps = np.asarray(hpjax.render(code, truth, camera))
+    snaps = np.asarray(hpjax.render_image(code, truth, camera))
     rough = hpjax.Pose(truth.x + 0.1, truth.y - 0.1, truth.theta + 2e-3)
-    ref = hpjax.estimate(snaps, rough, 4.0, n_modules=33)
+    ref = hpjax.estimate_phase(snaps, rough, 4.0, n_modules=33)
     one = hpjax.estimate_sharded(snaps, rough, 4.0, n_modules=33, devices=1, chunk=2)
     four = hpjax.estimate_sharded(snaps, rough, 4.0, n_modules=33, devices=2, chunk=2)
     for a, b, c in zip(jax.tree.leaves(ref), jax.tree.leaves(one), jax.tree.leaves(four),

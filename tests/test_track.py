@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from jaxtyping import install_import_hook
 
-from hpjax import Camera, HPCode, Pose, detect, render
+from hpjax import Camera, HPCode, Pose, detect, render_image
 
 with install_import_hook("hpjax.track", "beartype.beartype"):  # shape checks, as conftest does
     from hpjax import track
@@ -56,7 +56,7 @@ def sequence():
         ox, oy = np.round(t[0, :2]).astype(int) - CROP // 2
         pose = Pose(jnp.asarray(t[:, 0] - ox), jnp.asarray(t[:, 1] - oy), jnp.asarray(t[:, 2]))
         frames[:, oy : oy + CROP, ox : ox + CROP] += np.asarray(
-            render(HPCode(33, PERIOD, marker_id), pose, cam))
+            render_image(HPCode(33, PERIOD, marker_id), pose, cam))
     markers = detect(frames[0], PERIOD, snapshot=S)
     assert [m.id for m in markers] == list(IDS) and all(m.ok for m in markers)
     return frames, truth, markers
@@ -329,7 +329,7 @@ def test_100_frames_compile_once_and_scan_equals_loop():
     for marker_id, (_, _, th) in zip(IDS, starts, strict=True):
         pose = Pose(jnp.asarray(CROP / 2 + frac[:, 0]), jnp.asarray(CROP / 2 + frac[:, 1]),
                     jnp.asarray(th + 1e-3 * np.arange(phases)))
-        crops.append(np.asarray(render(HPCode(33, PERIOD, marker_id), pose, cam)))
+        crops.append(np.asarray(render_image(HPCode(33, PERIOD, marker_id), pose, cam)))
     steps = rng.integers(-1, 2, size=(n, 2, 2))
     steps[0] = 0
     shifts = np.clip(np.cumsum(steps, axis=0), -8, 8)

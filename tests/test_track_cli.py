@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 
 import hpjax
-from hpjax import Camera, HPCode, Pose, cli, render
+from hpjax import Camera, HPCode, Pose, cli, render_image
 from hpjax import _track_run as track_run
 from hpjax import track as track_module
 from hpjax.io import write_image, write_stack
@@ -66,7 +66,7 @@ def scene():
         pose = Pose(jnp.asarray(truth[:, c, 0] - ox), jnp.asarray(truth[:, c, 1] - oy),
                     jnp.asarray(truth[:, c, 2]))
         cover[:, oy : oy + CROP, ox : ox + CROP] += np.asarray(
-            render(HPCode(33, PERIOD, marker_id), pose, cam))
+            render_image(HPCode(33, PERIOD, marker_id), pose, cam))
     frames = np.clip(np.round(BACKGROUND + CONTRAST * cover), 0, 4095).astype(np.uint16)
     return frames, truth
 
@@ -433,7 +433,7 @@ def _big_sequence(folder):
         th = starts[c][2] + 1e-3 * np.arange(BIG_PHASES)
         pose = Pose(jnp.asarray(BIG_CROP / 2 + frac[:, 0]), jnp.asarray(BIG_CROP / 2 + frac[:, 1]),
                     jnp.asarray(th))
-        crops.append(np.asarray(render(HPCode(33, BIG_PERIOD, marker_id), pose, cam)))
+        crops.append(np.asarray(render_image(HPCode(33, BIG_PERIOD, marker_id), pose, cam)))
     steps = rng.integers(-2, 3, size=(BIG_T, 2, 2))
     steps[0] = 0
     shifts = np.cumsum(steps, axis=0)

@@ -12,7 +12,9 @@ from ._phase import STATUS_NAMES as STATUS_NAMES
 from ._phase import EstimatorConfig as EstimatorConfig
 from ._phase import PhaseEstimate as PhaseEstimate
 from ._phase import crop_size as crop_size
-from ._phase import estimate as estimate
+from ._phase import estimate_phase as estimate_phase
 from ._phase import with_band_window as with_band_window
+from ._refine import RefineResult as RefineResult
 from ._refine import refine as refine
+from ._refine import refine_batch as refine_batch
 from ._relative import relative_pose as relative_pose

@@ -20,7 +20,7 @@ from ._finders import (
     noise_to_range,
 )
 from ._marker import Marker
-from ._phase import OK, STATUS_NAMES, EstimatorConfig, estimate
+from ._phase import OK, STATUS_NAMES, EstimatorConfig, estimate_phase
 
 SNAPSHOT_SIZES = (64, 80, 96, 128, 160, 192, 256, 320, 384, 512, 640, 768, 1024)
 """Snapshot sides (px) detect and the Tracker pick from: powers of two and 1.25× / 1.5× them
@@ -297,7 +297,7 @@ def _measure(img, codes: list[CoarseCode], snapshot, config,
             column((c.y - o[1] for c, o in zip(members, offsets, strict=True)), size / 2),
             column((c.theta for c in members), 0.0),
         )
-        result = estimate(
+        result = estimate_phase(
             batch,
             rough,
             # padding slots repeat a member's period: the smallest period sizes the windows

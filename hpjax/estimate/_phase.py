@@ -887,7 +887,7 @@ def _static_crop(size: int, pixel_period, config: EstimatorConfig) -> int:
     return size if periods is None else crop_size(size, float(periods.min()), config)
 
 
-def estimate(
+def estimate_phase(
     snapshots: Float[ArrayLike, "..."],
     rough: Pose,
     pixel_period: Float[ArrayLike, "*batch"],

@@ -3,7 +3,7 @@
 Each marker's pose (x, y, θ) and pixel size are fitted, with the background, contrast and PSF σ
 as nuisance parameters, by Levenberg–Marquardt (optimistix) on a square crop of the image around
 the marker: residuals ``(image − model)/std`` with the model rendered by the same forward model as
-:func:`hpjax.render` (its kernel :func:`hpjax.render._optics.code_coverage`, evaluated only on
+:func:`hpjax.render_image` (its kernel :func:`hpjax.render._optics.code_coverage`, evaluated only on
 the pixels the code can reach; elsewhere the model is the background). For Gaussian noise this is
 the maximum-likelihood estimate, which reaches the Cramér–Rao bound of :func:`hpjax.crlb` (Kay,
 *Fundamentals of Statistical Signal Processing, Vol. 1*, 1993, ch. 7: the MLE is asymptotically
@@ -134,7 +134,8 @@ def _near_count(size: float, pixel_size_min: float, sigma: float, shape) -> int:
 
 def _coverage_at(code, pose, pixel_size, psf_sigma, px, py, cfg: _Config):
     """The renderer's coverage (:func:`hpjax.render._optics.code_coverage`, the kernel of
-    :func:`hpjax.render`) at flat pixel centres ``px, py`` (px), ``cfg.chunk`` pixels at a time."""
+    :func:`hpjax.render_image`) at flat pixel centres ``px, py`` (px), ``cfg.chunk`` pixels at a
+    time."""
     n = px.shape[0]
     ch = min(cfg.chunk, n)
     n_chunks = -(-n // ch)

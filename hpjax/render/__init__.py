@@ -2,6 +2,6 @@
 
 from ._camera import Camera as Camera
 from ._optics import gauss_legendre as gauss_legendre
-from ._render import render as render
+from ._render import render_image as render_image
 from ._sensor import expose as expose
 from ._sensor import straight_through_round as straight_through_round

@@ -48,7 +48,7 @@ def _as_lists(code, pose):
     return tuple(codes), poses
 
 
-def render(
+def render_image(
     code: HPCode | Sequence[HPCode],
     pose: Pose | Sequence[Pose],
     camera: Camera,

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from .._pose import Pose
-from ..render import Camera, render
+from ..render import Camera, render_image
 from ._robot import as_float, rotation
 
 
@@ -142,7 +142,7 @@ def render_window(microscope: Microscope, codes, poses_image, origin, key):
     """
     o = origin.astype(poses_image.dtype)
     poses = [Pose(p[0] - o[0], p[1] - o[1], p[2]) for p in poses_image]
-    return render(list(codes), poses, microscope.window_camera(), key=key)
+    return render_image(list(codes), poses, microscope.window_camera(), key=key)
 
 
 def render_windows(microscope: Microscope, codes, poses_image, origins, key):
