@@ -1,1 +1,1 @@
-"""Benchmarks that print ratios measured in one run (DESIGN §3); run each as a script."""
+"""Benchmarks that print ratios measured in one run; run each as a script."""

@@ -14,6 +14,7 @@ from . import mask as mask
 from . import render as render
 from . import sensor as sensor
 from . import servo as servo
+from . import track as track
 from ._pose import Pose as Pose
 from ._pose import wrap_angle as wrap_angle
 from ._sharding import device_mesh as device_mesh
@@ -23,6 +24,7 @@ from ._sharding import sharded_map as sharded_map
 from .bounds import CRLB as CRLB
 from .bounds import crlb as crlb
 from .estimate import EstimatorConfig as EstimatorConfig
+from .estimate import FrameStatus as FrameStatus
 from .estimate import Marker as Marker
 from .estimate import PhaseEstimate as PhaseEstimate
 from .estimate import RefineResult as RefineResult
@@ -47,3 +49,43 @@ try:
     __version__ = _metadata.version("hpjax")
 except _metadata.PackageNotFoundError:  # running from a source tree
     __version__ = "0.0.0+local"
+
+__all__ = [
+    "CRLB",
+    "Camera",
+    "DotPatch",
+    "EstimatorConfig",
+    "FrameStatus",
+    "HPCode",
+    "Marker",
+    "PhaseEstimate",
+    "Pose",
+    "RefineResult",
+    "TRACK_STATUS_NAMES",
+    "TrackResult",
+    "TrackSpec",
+    "TrackState",
+    "Tracker",
+    "crlb",
+    "detect",
+    "device_mesh",
+    "estimate",
+    "estimate_phase",
+    "estimate_sharded",
+    "io",
+    "mask",
+    "refine",
+    "refine_batch",
+    "relative_pose",
+    "render",
+    "render_image",
+    "sensor",
+    "servo",
+    "set_cpu_devices",
+    "sharded_map",
+    "track",
+    "track_run",
+    "track_step",
+    "wrap_angle",
+    "__version__",
+]

@@ -57,3 +57,18 @@ class Pose(eqx.Module):
         dx = jnp.asarray(px) - self.x
         dy = jnp.asarray(py) - self.y
         return (c * dx + s_ * dy) * pixel_size, (-s_ * dx + c * dy) * pixel_size
+
+    def relative(self, other: Pose, scale: ArrayLike = 1.0) -> Pose:
+        """Pose of ``other`` in the axes of this pose.
+
+        ``(R(−θ)·(p_other − p)·scale, wrap(θ_other − θ))``: with ``scale`` the pixel size
+        (physical units per px) the position comes in physical units.
+        """
+        u, v = self.to_code(other.x, other.y, scale)
+        return Pose(u, v, wrap_angle(jnp.asarray(other.theta) - self.theta))
+
+    def compose(self, relative: Pose, scale: ArrayLike = 1.0) -> Pose:
+        """The pose given as ``relative`` in the axes of this pose (the inverse of
+        :meth:`relative`): ``(p + R(θ)·p_rel / scale, θ + θ_rel)``."""
+        x, y = self.to_image(relative.x, relative.y, scale)
+        return Pose(x, y, self.theta + jnp.asarray(relative.theta))

@@ -2,7 +2,7 @@
 
 Every dot-coloured module (every True of :attr:`HPCode.modules`) becomes one square of side λ/2;
 squares are never merged, so a re-read recovers the module grid exactly. Coordinates are the code
-frame of DESIGN §2 in the code's physical unit (µm by convention): the origin is the centre of
+frame (u, v) in the code's physical unit (µm by convention): the origin is the centre of
 the central module.
 
 - SVG: user coordinates are (u, v) directly (+v downward, as in SVG); dots are drawn black on no

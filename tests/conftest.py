@@ -1,4 +1,4 @@
-"""Strict test configuration (DESIGN §6).
+"""Strict test configuration.
 
 x64 on, implicit rank promotion is an error, four CPU devices so sharding code is exercised, and
 jaxtyping shape annotations checked at run time (beartype) for every hpjax module.

@@ -110,6 +110,20 @@ def test_loop_tracks_truth_and_compiles_once(sequence, looped):
     assert track._TRACES[0] == n
 
 
+def test_results_carry_ids_and_print_values(looped):
+    tracker, results, _ = looped
+    r = results[-1]
+    assert np.asarray(r.marker_id).tolist() == list(IDS)
+    assert r.status_names.tolist() == ["ok", "ok"]
+    text = repr(r)
+    x0 = float(np.asarray(r.pose.x)[0])
+    assert text.startswith("TrackResult(id 5: x ") and f"{x0:.4f} px" in text
+    assert "id 300" in text and text.count(", ok") == 2
+    stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *results)
+    assert repr(stacked) == (f"TrackResult({T} frames × 2 markers, ids=[5, 300], "
+                             f"statuses {{'ok': {2 * T}}})")
+
+
 def test_run_scan_equals_loop(sequence, looped):
     frames, truth, markers = sequence
     _, results, _ = looped

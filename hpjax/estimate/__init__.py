@@ -7,6 +7,14 @@ from ._detect import detect as detect
 from ._detect import extract_snapshot as extract_snapshot
 from ._finders import find_finders as find_finders
 from ._finders import group_triples as group_triples
+from ._frame import FRAME_STATUS_NAMES as FRAME_STATUS_NAMES
+from ._frame import FrameStatus as FrameStatus
+from ._frame import WindowMeasurement as WindowMeasurement
+from ._frame import code_inside as code_inside
+from ._frame import cut_windows as cut_windows
+from ._frame import first_failure as first_failure
+from ._frame import measure_windows as measure_windows
+from ._frame import window_origins as window_origins
 from ._marker import Marker as Marker
 from ._phase import STATUS_NAMES as STATUS_NAMES
 from ._phase import EstimatorConfig as EstimatorConfig

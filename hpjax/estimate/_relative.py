@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import math
-
-from .._pose import Pose, wrap_angle
+from .._pose import Pose
 
 
 def relative_pose(reference, other) -> Pose:
@@ -15,7 +13,6 @@ def relative_pose(reference, other) -> Pose:
     """
     p1, p2 = reference.pose, other.pose
     s = 0.5 * (reference.pixel_size + other.pixel_size)
-    dx, dy = float(p2.x) - float(p1.x), float(p2.y) - float(p1.y)
-    c, sn = math.cos(float(p1.theta)), math.sin(float(p1.theta))
-    return Pose((c * dx + sn * dy) * s, (-sn * dx + c * dy) * s,
-                float(wrap_angle(float(p2.theta) - float(p1.theta))))
+    rel = Pose(float(p1.x), float(p1.y), float(p1.theta)).relative(
+        Pose(float(p2.x), float(p2.y), float(p2.theta)), s)
+    return Pose(float(rel.x), float(rel.y), float(rel.theta))

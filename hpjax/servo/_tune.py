@@ -23,7 +23,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._loop import TOLERANCE, ServoSetup, check_setup, servo_loop
+from ._loop import ServoSetup, servo_loop
+from ._simulate import TOLERANCE, check_setup
 
 
 def settling_objective(error, tolerance=TOLERANCE):
