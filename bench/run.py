@@ -5,9 +5,9 @@ name order, then ``hpjax study sizing`` (full config), each in its own Python pr
 JAX: no compilation cache or memory carried over), echoing their output. The final summary
 gathers, from this one run: the estimator's time per snapshot at S = 256 and 512 as a ratio to
 one S×S complex FFT (bench/estimate.py), ``detect`` on a 2456×2054 two-code frame as a ratio to
-one 512×512 FFT (bench/detect.py), the sizing study's wall time (issue 6 asks < 10 min on 2
+one 512×512 FFT (bench/detect.py), the sizing study's wall time (aim: < 3 min on 2
 cores) and the peak memory of a 10 000-image render → estimate sweep (bench/sweep_memory.py;
-issue 8 asks < 2 GB). No thresholds are enforced. ``--skip NAME`` (repeatable: a script name or
+aim: < 2 GB). No thresholds are enforced. ``--skip NAME`` (repeatable: a script name or
 ``sizing``) leaves a part out; run a script alone for its options (``python bench/NAME.py -h``).
 """
 
@@ -93,12 +93,12 @@ def summary(results: dict, failed: list[str], total: float) -> list[str]:
                     else "no figures (bench/detect.py skipped or failed)"))
     sz = results.get("sizing")
     lines.append("sizing study (full, hpjax study sizing): "
-                 + (f"{sz:.0f} s wall ({sz / 60:.1f} min; issue 6 asks < 10 min on 2 cores)"
+                 + (f"{sz:.0f} s wall ({sz / 60:.1f} min; aim: < 3 min on 2 cores)"
                     if sz is not None else "not run or failed"))
     sw = results.get("sweep_memory", {})
     lines.append(f"render → estimate sweep of {sw.get('n', '?')} images: "
                  + (f"peak memory {sw['peak_mb']:.0f} MB RSS ({sw['peak_mb'] / 1024:.2f} GB; "
-                    f"issue 8 asks < 2 GB), {sw.get('ms_per_image', float('nan')):.0f} ms/image"
+                    f"aim: < 2 GB), {sw.get('ms_per_image', float('nan')):.0f} ms/image"
                     if "peak_mb" in sw else "no figures (bench/sweep_memory.py skipped or failed)"))
     lines.append(f"all: {total:.0f} s" + (f"; failed: {', '.join(failed)}" if failed else ""))
     return lines

@@ -9,7 +9,7 @@ poses (inputs) and the estimates (outputs) exist for the whole sweep, never the 
 prints the peak resident memory of the process (``resource.getrusage``, ``ru_maxrss``) after a
 warm-up sweep of ``--chunk`` images (imports, compilation) and after the full sweep, the
 memory the images alone would take if held at once, and the time per image. No thresholds
-(issue 8 asks for < 2 GB).
+(the aim is < 2 GB).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Acceptance sweeps of the measurement issue (slow: `pytest -m slow`), plus small default
+"""Acceptance sweeps of the measurement accuracy (slow: `pytest -m slow`), plus small default
 versions that catch regressions.
 
 Ideal images: hpjax renderer, 512×512, snapshot 256, float64, no noise, σ_PSF = 1 px, poses within

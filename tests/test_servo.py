@@ -1,4 +1,4 @@
-"""The assembly servo (issue 5): hpjax.servo and studies/assembly.py.
+"""The assembly servo: hpjax.servo and studies/assembly.py.
 
 Default tests use short loops (≤ 70 frames); the ≥ 500-frame closed loop is ``-m slow``.
 """

@@ -1,4 +1,4 @@
-"""Scale-out over devices (issue 8): hpjax.sharded_map, estimate_sharded, sizing --devices."""
+"""Scale-out over devices: hpjax.sharded_map, estimate_sharded, sizing --devices."""
 
 import subprocess
 import sys
@@ -87,7 +87,7 @@ def test_estimate_sharded_matches_estimate():
 
 
 def test_sizing_sharded_identical():
-    """Issue 8 acceptance on a tiny config: 4 devices give exactly one device's numbers."""
+    """A tiny sizing config: 4 devices give exactly one device's numbers."""
     cfg = sizing.Config(periods=(5,), n_poses=6, n_crlb=1, n_refine=0, batch_size=2)
     one = sizing.run(cfg, progress=False)
     four = sizing.run(cfg, progress=False, devices=4)
