@@ -43,7 +43,7 @@ import numpy as np  # noqa: E402
 from _timing import batched_fft_seconds, fft_seconds, timed  # noqa: E402
 
 import hpjax  # noqa: E402
-from hpjax.estimate._phase import with_band_window  # noqa: E402
+from hpjax.estimate import with_band_window  # noqa: E402
 
 N_POSES = 4
 RENDER_SIZE = 512
@@ -141,7 +141,7 @@ def main(argv=None) -> None:
                              "stopping early (at least one call)")
     parser.add_argument("--symmetric-passes", default="auto",
                         help="comma list of symmetric passes to time: 'auto' (the default, "
-                             "hpjax.estimate._phase.symmetric_pass_count) or a number")
+                             "symmetric_pass_count) or a number")
     parser.add_argument("--time-limit", type=float, default=170.0,
                         help="seconds for the whole run: a configuration whose predicted "
                              "call would overrun its share gets a smaller batch (printed); "

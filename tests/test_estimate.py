@@ -185,7 +185,7 @@ def test_symmetric_pass_count_follows_periods_per_snapshot():
     """One symmetric pass where the snapshot spans ≥ 12 periods, two below or when the period
     is unknown; an explicit count is kept, and ``with_band_window`` fixes it for a jit."""
     from hpjax.estimate import with_band_window
-    from hpjax.estimate._phase import symmetric_pass_count
+    from hpjax.estimate._phase_config import symmetric_pass_count
 
     auto = EstimatorConfig()
     assert symmetric_pass_count(256, 8.0, auto) == 1  # 32 periods
@@ -200,7 +200,7 @@ def test_symmetric_pass_count_follows_periods_per_snapshot():
 def test_patch_symmetric_mask_reaches_into_the_background():
     """``layout="patch"``: a negative ``symmetric_side_border`` moves the symmetric mask's 50 %
     edge out by that many modules on all four sides; the frequency passes' mask stays."""
-    from hpjax.estimate._phase import periodic_area_weight
+    from hpjax.estimate._phase_masks import periodic_area_weight
 
     n = 9
     edge = jnp.asarray([n / 2])
@@ -208,9 +208,10 @@ def test_patch_symmetric_mask_reaches_into_the_background():
     for border, expect in ((0.0, n / 2), (-0.5, n / 2 + 0.5)):
         cfg = EstimatorConfig(layout="patch", symmetric_side_border=border)
         for u, v in ((jnp.asarray([expect]), zero), (zero, jnp.asarray([-expect]))):
-            assert float(periodic_area_weight(u, v, n, cfg, symmetric=True)[0]) == \
+            assert float(periodic_area_weight(u, v, cfg.mask(n), symmetric=True)[0]) == \
                 pytest.approx(0.5, abs=1e-6)
-        assert float(periodic_area_weight(edge, zero, n, cfg)[0]) == pytest.approx(0.5, abs=1e-6)
+        assert float(periodic_area_weight(edge, zero, cfg.mask(n))[0]) == \
+            pytest.approx(0.5, abs=1e-6)
 
 
 def test_first_pass_fundamentals_alone_same_poses(ideal):
@@ -237,14 +238,15 @@ def test_symmetric_window_same_poses_and_its_period_limit(ideal):
     (112 px of S = 128 at 4 px): the same poses as on the whole snapshot; a window too small
     for the measured period flags the elements "period-range" instead of clipping the mask."""
     from hpjax.estimate import with_band_window
-    from hpjax.estimate._phase import _symmetric_window_limits, symmetric_window_size
+    from hpjax.estimate._phase_config import symmetric_window_limits, symmetric_window_size
 
     code, imgs, rough, truth = ideal
     auto = EstimatorConfig()
     assert symmetric_window_size(S, 4.0, 33, auto) == 112
     assert symmetric_window_size(S, None, 33, auto) == S  # unknown periods: the whole
     assert symmetric_window_size(256, 8.0, 33, auto) == 208
-    assert _symmetric_window_limits(256, 208, 33, auto) == (pytest.approx(5.15, abs=0.01), False)
+    assert symmetric_window_limits(256, 208, auto.mask(33)) == (pytest.approx(5.15, abs=0.01),
+                                                                 False)
     assert with_band_window(auto, 256, 8.0, max_period=8.0).symmetric_window == 208
     assert with_band_window(auto, 256, 8.0).symmetric_window is None
     r = Pose(rough.x[:4], rough.y[:4], rough.theta[:4])
@@ -265,14 +267,15 @@ def test_symmetric_mask_matches_its_definition(n_modules, module_px):
     """The symmetric mask (one step per axis where its body and corner edges lie apart) equals
     the code square less the ID row's border and its mirror and less all four 8×8 corners, each
     edge a C³ septic step (numpy reference, four steps)."""
-    from hpjax.estimate._phase import _edges_apart, periodic_area_weight
+    from hpjax.estimate._phase_masks import edges_apart, periodic_area_weight
     from hpjax.layout import FINDER_SIZE
 
     cfg = EstimatorConfig()
-    assert _edges_apart(n_modules, cfg)
+    m = cfg.margins
+    assert edges_apart(cfg.mask(n_modules))
     g = np.linspace(-n_modules / 2 - 2, n_modules / 2 + 2, 301)
     u, v = np.meshgrid(g, g)
-    got = np.asarray(periodic_area_weight(jnp.asarray(u), jnp.asarray(v), n_modules, cfg,
+    got = np.asarray(periodic_area_weight(jnp.asarray(u), jnp.asarray(v), cfg.mask(n_modules),
                                           symmetric=True, module_px=module_px))
 
     def septic(t):
@@ -280,12 +283,97 @@ def test_symmetric_mask_matches_its_definition(n_modules, module_px):
         return x**4 * (35 - 84 * x + 70 * x**2 - 20 * x**3)
 
     shrink = min(1.0, max(0.25, (n_modules - 17) / 16))
-    tw, half = cfg.symmetric_taper * shrink, n_modules / 2
+    tw, half = m.symmetric_taper * shrink, n_modules / 2
     inner_u = half - cfg.symmetric_side_border * shrink - tw / 2
-    inner_v = half - (cfg.symmetric_border + cfg.blur_margin / module_px) * shrink - tw / 2
-    corner = cfg.symmetric_corner + cfg.symmetric_corner_blur / module_px
+    inner_v = half - (m.symmetric_border + m.blur / module_px) * shrink - tw / 2
+    corner = m.symmetric_corner + m.symmetric_corner_blur / module_px
     edge = max(half - (FINDER_SIZE + 1) - corner * shrink - tw / 2, 1.0)  # finder + separator
     au, av = np.abs(u), np.abs(v)
     want = (septic((inner_u - au) / tw) * septic((inner_v - av) / tw)
             * (1 - septic((au - edge) / tw) * septic((av - edge) / tw)))
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+
+
+def test_status_vocabulary_and_readable_results(ideal):
+    """Statuses are an eqx.Enumeration; the codes, names and a result's repr agree."""
+    from hpjax.estimate import EstimateStatus, PhaseEstimate
+
+    assert STATUS_NAMES == {0: "ok", 1: "weak-signal", 2: "fit-residual", 3: "non-finite",
+                            4: "period-range", 5: "bad-polarity"}
+    assert EstimateStatus[EstimateStatus.bad_polarity] == "bad-polarity"
+    code, imgs, rough, truth = ideal
+    r = Pose(rough.x[:4], rough.y[:4], rough.theta[:4])
+    est = estimate_phase(imgs[:4], r, np.full(4, 4.0), n_modules=33)
+    assert isinstance(est, PhaseEstimate)
+    assert list(est.status_names) == ["ok"] * 4 and bool(np.all(est.ok))
+    one = jax.tree_util.tree_map(lambda a: a[1], est)
+    text = repr(one)
+    assert text.startswith("PhaseEstimate(x=") and "status='ok'" in text
+    for value, unit in ((one.pose.x, "px"), (one.pose.y, "px"), (one.pose.theta, "rad"),
+                        (one.pixel_period, "px")):
+        assert f"{float(value):.6f} {unit}" in text
+    assert "'ok', 'ok', 'ok', 'ok'" in repr(est)
+
+
+def test_status_limits_are_applied(ideal):
+    """``min_peak`` and ``max_residual`` set the "weak-signal" and "fit-residual" statuses (the
+    ideal snapshots' peak power is ≈ 0.1–0.3 and their residual ≈ 1e-3 rad)."""
+    code, imgs, rough, truth = ideal
+    r = Pose(rough.x[:4], rough.y[:4], rough.theta[:4])
+    base = estimate_phase(imgs[:4], r, np.full(4, 4.0), n_modules=33)
+    for config, name in ((EstimatorConfig(min_peak=0.99), "weak-signal"),
+                         (EstimatorConfig(max_residual=1e-9), "fit-residual")):
+        est = estimate_phase(imgs[:4], r, np.full(4, 4.0), n_modules=33, config=config)
+        assert list(est.status_names) == [name] * 4
+        # the limits change only the status, not the numbers
+        np.testing.assert_array_equal(np.asarray(est.pose.x), np.asarray(base.pose.x))
+
+
+@pytest.mark.parametrize("polarity", [0.0, 2.0, np.nan, np.array([1.0, 0.0, 1.0, 1.0]), "grey"])
+def test_polarity_is_checked_at_the_boundary(ideal, polarity):
+    """A polarity other than "bright"/"dark"/±1 is refused before any work (0.0 used to be
+    taken as dark and returned status ok with x 4.6 px off)."""
+    code, imgs, rough, truth = ideal
+    r = Pose(rough.x[:4], rough.y[:4], rough.theta[:4])
+    with pytest.raises(ValueError, match="polarity must be 'bright', 'dark', \\+1 or -1"):
+        estimate_phase(imgs[:4], r, np.full(4, 4.0), n_modules=33, polarity=polarity)
+
+
+def test_traced_polarity_gets_a_status(ideal):
+    """Inside a jit the polarity is traced: a sign other than ±1 gives "bad-polarity", ±1 the
+    same poses as outside."""
+    from hpjax.estimate import with_band_window
+
+    code, imgs, rough, truth = ideal
+    r = Pose(rough.x[:4], rough.y[:4], rough.theta[:4])
+    config = with_band_window(EstimatorConfig(), S, 4.0, max_period=4.0)
+    run = jax.jit(lambda im, ro, sign: estimate_phase(im, ro, np.full(4, 4.0), n_modules=33,
+                                                      polarity=sign, config=config))
+    est = run(imgs[:4], r, jnp.asarray([1.0, 0.0, 1.0, jnp.nan]))
+    assert list(est.status_names) == ["ok", "bad-polarity", "ok", "bad-polarity"]
+    outside = estimate_phase(imgs[:4], r, np.full(4, 4.0), n_modules=33)
+    np.testing.assert_allclose(np.asarray(est.pose.x)[[0, 2]], np.asarray(outside.pose.x)[[0, 2]],
+                               rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("n_modules, layout", [(34, "hp"), (15, "hp"), (16, "hp"),
+                                               (True, "hp"), (8, "patch"), (1, "patch")])
+def test_n_modules_is_checked(n_modules, layout):
+    """N must be an odd integer ≥ 17 for an HP code (≥ 3 for a dot patch): refused before any
+    work, also for a caller's own jit (N is static)."""
+    from hpjax.estimate._phase import _estimate_batch
+
+    config = EstimatorConfig(layout=layout)
+    snaps = np.zeros((1, 64, 64))
+    with pytest.raises(ValueError, match="n_modules must be"):
+        estimate_phase(snaps, Pose(32.0, 32.0, 0.0), 4.0, n_modules=n_modules, config=config)
+    with pytest.raises(ValueError, match="n_modules must be"):
+        rough = Pose(jnp.full(1, 32.0), jnp.full(1, 32.0), jnp.zeros(1))
+        _estimate_batch(jnp.asarray(snaps), rough, jnp.full(1, 4.0), jnp.ones(1), n_modules,
+                        config)
+
+
+def test_config_checks():
+    for bad in (dict(layout="grid"), dict(passes=0), dict(iterations=0), dict(band_window=4)):
+        with pytest.raises(ValueError, match="EstimatorConfig"):
+            EstimatorConfig(**bad)

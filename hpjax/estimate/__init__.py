@@ -9,6 +9,7 @@ from ._finders import find_finders as find_finders
 from ._finders import group_triples as group_triples
 from ._marker import Marker as Marker
 from ._phase import STATUS_NAMES as STATUS_NAMES
+from ._phase import EstimateStatus as EstimateStatus
 from ._phase import EstimatorConfig as EstimatorConfig
 from ._phase import PhaseEstimate as PhaseEstimate
 from ._phase import crop_size as crop_size
