@@ -13,9 +13,13 @@ point-symmetric about c is e^(−i k·c) times a real function at every frequenc
 of the masked snapshot's transform at the lattice frequencies give c without any bias from the
 asymmetric content (corner finder, ID) or from the band-pass.
 
-Everything here is pure, static-shaped JAX: ``estimate_phase`` is jit-compiled, vmapped over a batch
-and differentiable with respect to the snapshot pixels.
+Everything here is pure, static-shaped JAX: ``estimate_phase`` is jit-compiled, vmapped over a
+batch and differentiable with respect to the snapshot pixels. This module holds the public entry,
+the per-snapshot sequence of passes and the one jit entry; the passes are in ``_phase_passes``,
+the masks in ``_phase_masks``, the options and the sizes derived from the periods in
+``_phase_config``, the result and its statuses in ``_phase_result``.
 """
+
 from __future__ import annotations
 
 import jax
