@@ -17,6 +17,7 @@ from ._frame import measure_windows as measure_windows
 from ._frame import window_origins as window_origins
 from ._marker import Marker as Marker
 from ._phase import STATUS_NAMES as STATUS_NAMES
+from ._phase import EstimateStatus as EstimateStatus
 from ._phase import EstimatorConfig as EstimatorConfig
 from ._phase import PhaseEstimate as PhaseEstimate
 from ._phase import crop_size as crop_size
