@@ -920,15 +920,15 @@ def _cmd_export(args) -> int:
 def _studies() -> dict[str, str]:
     """Available studies: name → first line of the module docstring (modules of the
     ``studies`` package with a top-level ``main``), read without importing them."""
-    spec = importlib.util.find_spec("studies")
+    spec = importlib.util.find_spec("hpjax_studies")
     if spec is None or not spec.submodule_search_locations:
-        raise UserError("the 'studies' package is not installed (pip install the hpjax "
+        raise UserError("the 'hpjax_studies' package is not installed (pip install the hpjax "
                         "project, not only the hpjax package)")
     found = {}
     for info in pkgutil.iter_modules(spec.submodule_search_locations):
         if info.name.startswith("_") or info.ispkg:
             continue
-        sub = importlib.util.find_spec(f"studies.{info.name}")
+        sub = importlib.util.find_spec(f"hpjax_studies.{info.name}")
         if sub is None or not sub.origin or not sub.origin.endswith(".py"):
             continue
         try:
@@ -954,7 +954,7 @@ def _cmd_study(args) -> int:
         names = ", ".join(studies) or "none"
         raise UserError(f"unknown study '{args.name}' (available: {names}; see "
                         f"'{PROG} study --list')")
-    module = importlib.import_module(f"studies.{args.name}")
+    module = importlib.import_module(f"hpjax_studies.{args.name}")
     study_main = module.main
     kwargs = {"quick": args.quick, "out": args.out}
     if args.devices is not None:

@@ -21,7 +21,7 @@ latency. ``--quick`` runs 70 frames per run (the full study 600), draws only eac
 code (the neighbour moves an estimate by ≈ 1e-7 px) and makes one tuning step on 25 frames
 (full: 6 steps on 60 frames).
 
-``python -m studies.assembly`` or ``hpjax study assembly [--quick] [--out DIR]``.
+``python -m hpjax_studies assembly`` or ``hpjax study assembly [--quick] [--out DIR]``.
 """
 
 from __future__ import annotations
@@ -36,7 +36,8 @@ import jax
 import numpy as np
 
 from hpjax import servo
-from studies._common import write_rows
+
+from ._common import write_rows
 
 NAME = "assembly"
 RUNS = ("A", "B")
@@ -282,9 +283,3 @@ def main(quick: bool = False, out: str | Path = ".") -> list[Path]:
         print(line)
     return paths
 
-
-if __name__ == "__main__":  # pragma: no cover
-    import sys
-
-    jax.config.update("jax_enable_x64", True)  # as the hpjax command does
-    main(quick="--quick" in sys.argv)

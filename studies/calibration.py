@@ -6,7 +6,7 @@ Simulates the published protocol (3 sensors × 20 compressions, 0–200 mN, refe
 (:func:`hpjax.sensor.fit_thickness`, 782 N/m in theory), and checks by Monte Carlo that the
 reported standard errors are honest (SE / observed scatter ≈ 1, 1σ coverage ≈ 68 %).
 
-``python -m studies.calibration`` or ``hpjax study calibration [--quick] [--out DIR]``.
+``python -m hpjax_studies calibration`` or ``hpjax study calibration [--quick] [--out DIR]``.
 """
 
 from __future__ import annotations
@@ -22,7 +22,8 @@ import numpy as np
 
 from hpjax import sensor
 from hpjax.sensor import simulate as sim
-from studies._common import write_rows
+
+from ._common import write_rows
 
 NAME = "calibration"
 
@@ -285,8 +286,3 @@ def main(quick: bool = False, out: str | Path = ".") -> list[Path]:
         print(line)
     return paths
 
-
-if __name__ == "__main__":  # pragma: no cover
-    import sys
-
-    main(quick="--quick" in sys.argv)

@@ -9,7 +9,7 @@ contact-detection hit rate and the stiffness error. :func:`run_rendered` repeats
 compression end to end on rendered images (two codes per frame, measured by
 :func:`hpjax.detect`).
 
-``python -m studies.compression`` or ``hpjax study compression [--quick] [--out DIR]``.
+``python -m hpjax_studies compression`` or ``hpjax study compression [--quick] [--out DIR]``.
 """
 
 from __future__ import annotations
@@ -397,8 +397,3 @@ def main(quick: bool = False, out: str | Path = ".") -> list[Path]:
         print(line)
     return paths
 
-
-if __name__ == "__main__":  # pragma: no cover
-    import sys
-
-    main(quick="--quick" in sys.argv)

@@ -18,7 +18,7 @@ smallest resolved amplitude is the smallest A resolved together with every large
 Noise: the camera noise and stage jitter calibrated on the published static std by
 ``studies/noise.py`` (Table I), i.e. the noise of the real set-up, not an ideal camera.
 
-``python -m studies.methods`` or ``hpjax study methods [--quick] [--out DIR]``.
+``python -m hpjax_studies methods`` or ``hpjax study methods [--quick] [--out DIR]``.
 """
 
 from __future__ import annotations
@@ -31,9 +31,9 @@ import numpy as np
 
 from hpjax._progress import Progress
 from hpjax.estimate import centroid_centre
-from studies._common import run_and_write, write_rows
 
 from . import _microscope as mic
+from ._common import run_and_write, write_rows
 
 NAME = "methods"
 METHODS = ("finder", "centroid", "phase")
@@ -240,8 +240,3 @@ def main(quick: bool = False, out: str | Path = ".", devices: int | None = None)
     cfg = Config.quick() if quick else Config()
     return run_and_write(NAME, cfg, run, write_csv, plot, summary_lines, out)
 
-
-if __name__ == "__main__":  # pragma: no cover
-    import sys
-
-    main(quick="--quick" in sys.argv)

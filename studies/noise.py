@@ -22,7 +22,7 @@ finders.
    3·σ·√(2/n) with σ the within-step std and n frames per step; the ratio to σ itself (the
    criterion of ``studies/methods.py``, which is about single frames) is reported too.
 
-``python -m studies.noise`` or ``hpjax study noise [--quick] [--out DIR]``.
+``python -m hpjax_studies noise`` or ``hpjax study noise [--quick] [--out DIR]``.
 """
 
 from __future__ import annotations
@@ -37,9 +37,9 @@ import numpy as np
 
 import hpjax
 from hpjax._progress import Progress
-from studies._common import run_and_write, write_rows
 
 from . import _microscope as mic
+from ._common import run_and_write, write_rows
 
 NAME = "noise"
 PUBLISHED_STD = (1.8, 2.4, 4.56)
@@ -375,8 +375,3 @@ def main(quick: bool = False, out: str | Path = ".", devices: int | None = None)
     cfg = Config.quick() if quick else Config()
     return run_and_write(NAME, cfg, run, write_csv, plot, summary_lines, out)
 
-
-if __name__ == "__main__":  # pragma: no cover
-    import sys
-
-    main(quick="--quick" in sys.argv)

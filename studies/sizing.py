@@ -29,7 +29,7 @@ pixel-aperture quadrature → here 3×3 (``quadrature=3``: 1.3e-6 of the contras
 faster), snapshot = the smallest multiple of 8 px holding the rotated patch inside the
 estimator's disc.
 
-``python -m studies.sizing`` or ``hpjax study sizing [--quick] [--out DIR]``.
+``python -m hpjax_studies sizing`` or ``hpjax study sizing [--quick] [--out DIR]``.
 """
 
 from __future__ import annotations
@@ -47,7 +47,8 @@ import numpy as np
 import hpjax
 from hpjax._progress import Progress
 from hpjax.render import expose
-from studies._common import run_and_write, study_mesh, write_rows
+
+from ._common import run_and_write, study_mesh, write_rows
 
 NAME = "sizing"
 
@@ -435,14 +436,9 @@ def summary_lines(results: Results) -> list[str]:
 def main(quick: bool = False, out: str | Path = ".", devices: int | None = None) -> list[Path]:
     """Run, write ``sizing.csv`` and ``sizing.png`` into ``out`` and print the table and the
     wall time. ``devices`` N shards the sweep over N devices (on a CPU, N CPU devices are set
-    up when JAX has not started yet: :func:`studies._common.study_mesh`); same numbers."""
+    up when JAX has not started yet: :func:`hpjax_studies._common.study_mesh`); same numbers."""
     cfg = Config.quick() if quick else Config()
     mesh = study_mesh(devices)
     return run_and_write(NAME, cfg, functools.partial(run, devices=mesh), write_csv, plot,
                          summary_lines, out)
 
-
-if __name__ == "__main__":  # pragma: no cover
-    import sys
-
-    main(quick="--quick" in sys.argv)

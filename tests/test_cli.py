@@ -190,7 +190,7 @@ def test_study_runs_main_and_devices(capsys, tmp_path, monkeypatch):
         return [out / "b.csv", out / "b.png"]
 
     for name, fn in (("fake_dev", with_devices), ("fake_plain", without)):
-        monkeypatch.setitem(sys.modules, f"studies.{name}", types.SimpleNamespace(main=fn))
+        monkeypatch.setitem(sys.modules, f"hpjax_studies.{name}", types.SimpleNamespace(main=fn))
     monkeypatch.setattr(cli, "_studies", lambda: {"fake_dev": "", "fake_plain": ""})
     code, out, _ = _run(capsys, "study", "fake_dev", "--quick", "--devices", 3, "--out", tmp_path)
     assert code == 0 and calls[-1] == (True, tmp_path, 3)

@@ -22,7 +22,7 @@ if "hpjax.servo" not in sys.modules:  # not imported by hpjax/__init__: check it
         import hpjax.servo  # noqa: F401
 from hpjax import servo  # noqa: E402
 from hpjax.servo import _loop, _tune  # noqa: E402
-from studies import assembly  # noqa: E402
+from hpjax_studies import assembly  # noqa: E402
 
 TOL_XY, TOL_TH = 0.05, 1e-3  # µm, rad: the published 50 nm and 1 mrad
 RUN_A = (150.0, -100.0, 0.02)

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import hpjax
-from studies import sizing
+from hpjax_studies import sizing
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -98,7 +98,7 @@ def test_sizing_sharded_identical():
 
 def test_study_mesh_sets_up_cpu_devices():
     """--devices N on a CPU: N CPU devices exist when JAX starts in a fresh process."""
-    code = ("from studies._common import study_mesh; import jax; m = study_mesh(3); "
+    code = ("from hpjax_studies._common import study_mesh; import jax; m = study_mesh(3); "
             "print(m.devices.size, len(jax.devices()))")
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
                          text=True, timeout=120, env={"JAX_PLATFORMS": "cpu", **_env()})

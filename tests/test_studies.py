@@ -1,17 +1,22 @@
-"""The measurement-performance studies (issue 6): methods, noise, sizing, design optimisation.
+"""The studies' registry and packaging, and the measurement-performance studies: methods, noise,
+sizing, design optimisation.
 
-Each runs its ``--quick`` form once per module (``main(quick=True)``) and checks measured numbers
-against the thresholds of the issue; the full runs are ``@pytest.mark.slow``.
+Each study runs its quick form once per module and its measured numbers are checked against the
+published values; the full runs are ``@pytest.mark.slow``.
 """
 
 import csv
 import dataclasses
 import math
+import pkgutil
+import tomllib
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from studies import methods, noise, sizing
+import hpjax_studies
+from hpjax_studies import methods, noise, sizing
 
 STUDIES = (methods, noise, sizing)
 
@@ -33,6 +38,35 @@ def test_study_contract():
             cfg.seed = 3
         for name in ("run", "write_csv", "plot", "main"):
             assert callable(getattr(mod, name))
+
+
+def test_registry_lists_every_study():
+    """available(): one entry per study module (a module with ``main``), one-line summaries."""
+    pkg = Path(hpjax_studies.__file__).parent
+    modules = {m.name for m in pkgutil.iter_modules([str(pkg)]) if not m.name.startswith("_")
+               and "\ndef main(" in (pkg / f"{m.name}.py").read_text()}
+    studies = hpjax_studies.available()
+    assert set(studies) == modules == {"assembly", "calibration", "compression", "methods",
+                                       "noise", "sizing"}
+    for name, info in studies.items():
+        assert info.name == name and info.summary and "\n" not in info.summary
+        assert 0 < info.quick_seconds <= 600
+    assert [n for n, s in studies.items() if s.shards] == ["sizing"]
+
+
+def test_run_rejects_an_unknown_name():
+    with pytest.raises(ValueError, match="available: assembly, calibration"):
+        hpjax_studies.run("no_such_study")
+
+
+def test_packaging_lists_every_subpackage():
+    """The explicit package list of pyproject.toml (needed to install studies/ as hpjax_studies)
+    names every package of the tree."""
+    root = Path(__file__).parent.parent
+    cfg = tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]
+    tree = {".".join(p.parent.relative_to(root).parts) for p in root.glob("hpjax/**/__init__.py")}
+    assert set(cfg["packages"]) == tree | {"hpjax_studies"}
+    assert cfg["package-dir"] == {"hpjax_studies": "studies"}
 
 
 # -- methods (Fig. 5) ------------------------------------------------------------------------

@@ -15,7 +15,7 @@ if "hpjax.sensor" not in sys.modules:  # until hpjax/__init__ imports it under c
     with install_import_hook("hpjax.sensor", "beartype.beartype"):
         import hpjax.sensor  # noqa: F401
 from hpjax import sensor  # noqa: E402
-from studies import calibration, compression  # noqa: E402
+from hpjax_studies import calibration, compression  # noqa: E402
 
 
 def _rows(path):
