@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -37,7 +36,7 @@ import numpy as np
 
 from hpjax import servo
 
-from ._common import write_rows
+from ._common import figure, progress_bar, run_and_write, save_figure, write_table
 
 NAME = "assembly"
 RUNS = ("A", "B")
@@ -52,19 +51,19 @@ class Config:
     gain matters rather than the speed bound).
     """
 
-    n_frames: int = 600
-    dt: float = 0.04
-    gain: float = 5.0
-    vibration_rms: float = 0.5
+    n_frames: int = 600  # frames per closed-loop run
+    dt: float = 0.04  # frame interval (s)
+    gain: float = 5.0  # controller gain γ (1/s)
+    vibration_rms: float = 0.5  # common-mode vibration per axis (µm rms)
     initial_errors: tuple[tuple[float, float, float], ...] = (
-        (150.0, -100.0, 0.02), (60.0, 180.0, -0.015))
+        (150.0, -100.0, 0.02), (60.0, 180.0, -0.015))  # (µm, µm, rad)
     steady_frames: int = 250
-    tune_error: tuple[float, float, float] = (20.0, -15.0, 0.003)
-    tune_frames: int = 60
-    tune_steps: int = 6
-    tune_start: float = 1.5
-    tune_rate: float = 0.15
-    neighbours: bool = True
+    tune_error: tuple[float, float, float] = (20.0, -15.0, 0.003)  # (µm, µm, rad)
+    tune_frames: int = 60  # frames per tuning run
+    tune_steps: int = 6  # gradient steps on log γ
+    tune_start: float = 1.5  # starting γ (1/s)
+    tune_rate: float = 0.15  # learning rate on log γ
+    neighbours: bool = True  # draw the neighbouring code's edge in each window
     seed: int = 0
 
     @classmethod
@@ -97,10 +96,11 @@ class Results:
     loop_seconds: float  # wall time of the 4-run compiled loop (compile included)
 
 
-def run(config: Config, progress: Callable[[int, int], None] | None = None) -> Results:
-    """The four closed-loop runs (one compiled, vmapped scan), then the gain tuning."""
+def run(config: Config, progress: bool | None = None) -> Results:
+    """The four closed-loop runs (one compiled, vmapped scan), then the gain tuning;
+    ``progress``: a bar of the two phases (None: on a terminal only)."""
     cfg = config
-    tick = progress or (lambda n, t: None)
+    bar = progress_bar(2, NAME, "phases", progress)
     setup = cfg.setup()
     e0 = np.asarray(cfg.initial_errors * 2, float)
     every = np.array([True] * len(cfg.initial_errors) + [False] * len(cfg.initial_errors))
@@ -108,7 +108,7 @@ def run(config: Config, progress: Callable[[int, int], None] | None = None) -> R
     trace = servo.simulate(setup, e0, every_frame=every, key=jax.random.key(cfg.seed))
     trace = jax.tree.map(np.asarray, trace)
     loop_seconds = time.perf_counter() - start
-    tick(1, 2)
+    bar.update(1)
     summ = servo.summarize(trace, setup, steady_frames=cfg.steady_frames)
     meas = servo.summarize(trace, setup, steady_frames=cfg.steady_frames, measured=True)
     k = len(cfg.initial_errors)
@@ -117,7 +117,8 @@ def run(config: Config, progress: Callable[[int, int], None] | None = None) -> R
     tuning = servo.tune_gain(
         cfg.setup(cfg.tune_frames), cfg.tune_error, gain=cfg.tune_start, steps=cfg.tune_steps,
         learning_rate=cfg.tune_rate, key=jax.random.key(cfg.seed + 1))
-    tick(2, 2)
+    bar.update(1)
+    bar.close()
     return Results(config=cfg, setup=setup, trace=trace, every=ev, once=on,
                    measured_every=meas[:k], ratio=ratio, tuning=tuning,
                    loop_seconds=loop_seconds)
@@ -176,23 +177,18 @@ def write_csv(results: Results, path: str | Path) -> Path:
         rows.append(dict(kind="tune", frame=int(t.settle_frames[it]), gamma_per_s=t.gains[it],
                          objective=t.objectives[it], slope=t.slopes[it],
                          **_xyz("e", t.final_error[it])))
-    return write_rows(path, COLUMNS, rows, digits=8)
+    return write_table(path, COLUMNS, rows, digits=8)
 
 
 def plot(results: Results, path: str | Path) -> Path:
     """Error curves of both runs (every frame), once vs every frame, vibration, gain tuning."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     r = results
     path = Path(path)
     tr = r.trace
     k = len(r.config.initial_errors)
     tol = np.asarray(servo.TOLERANCE) * _UNITS
-    fig, ax = plt.subplots(2, 3, figsize=(15, 8.5))
-    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    fig, ax = figure(2, 3, (15, 8.5))
+    colors = [f"C{i}" for i in range(10)]  # the default colour cycle
     t = tr.time[0]
     for i in range(k):
         e = np.abs(tr.error[i]) * _UNITS
@@ -242,10 +238,7 @@ def plot(results: Results, path: str | Path) -> Path:
         ax[1, 2].annotate(str(i), (g, j), fontsize=7, xytext=(3, 3), textcoords="offset points")
     ax[1, 2].set(xlabel="γ (1/s)", ylabel="objective J (settling + accuracy)",
                  title=f"gradient descent on γ: {tu.gains[0]:.2f} → {tu.gain:.2f} /s")
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=100)
 
 
 def _fmt(v):
@@ -274,12 +267,7 @@ def summary_lines(results: Results) -> list[str]:
 
 
 def main(quick: bool = False, out: str | Path = ".") -> list[Path]:
-    cfg = Config.quick() if quick else Config()
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    results = run(cfg)
-    paths = [write_csv(results, out / f"{NAME}.csv"), plot(results, out / f"{NAME}.png")]
-    for line in summary_lines(results):
-        print(line)
-    return paths
-
+    """Run (``quick``: :meth:`Config.quick`), write ``assembly.csv`` and ``assembly.png`` into
+    ``out``, print the summary."""
+    return run_and_write(NAME, Config.quick() if quick else Config(), run, write_csv, plot,
+                         summary_lines, out)

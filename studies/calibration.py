@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -23,7 +22,7 @@ import numpy as np
 from hpjax import sensor
 from hpjax.sensor import simulate as sim
 
-from ._common import write_rows
+from ._common import figure, progress_bar, run_and_write, save_figure, write_table
 
 NAME = "calibration"
 
@@ -32,20 +31,21 @@ NAME = "calibration"
 class Config:
     """Study parameters (SI units). ``n_seeds``: Monte-Carlo repetitions of the whole protocol."""
 
-    stiffness: float = sim.K_MEASURED
-    k_spread: float = 1.0
+    stiffness: float = sim.K_MEASURED  # mean CT-joint stiffness (N/m)
+    k_spread: float = 1.0  # sensor-to-sensor std of the stiffness (N/m)
     n_sensors: int = 3
-    n_compressions: int = 20
-    n_points: int = 100
-    force_max: float = 0.2
-    force_noise: float = sim.REFERENCE_NOISE
-    displacement_noise: float = 60e-9
-    offset_std: float = 0.5e-3
-    n_seeds: int = 200
+    n_compressions: int = 20  # per sensor
+    n_points: int = 100  # displacement steps per compression
+    force_max: float = 0.2  # N
+    force_noise: float = sim.REFERENCE_NOISE  # reference sensor noise (N)
+    displacement_noise: float = 60e-9  # HP-code relative displacement noise (m)
+    offset_std: float = 0.5e-3  # reference sensor offset std per compression (N)
+    n_seeds: int = 200  # Monte-Carlo repetitions of the protocol
     seed: int = 0
 
     @classmethod
     def quick(cls) -> Config:
+        """20 Monte-Carlo seeds."""
         return cls(n_seeds=20)
 
 
@@ -116,13 +116,13 @@ def _mc(cfg: Config, keys):
     return jax.vmap(seed)(keys)
 
 
-def run(config: Config, progress: Callable[[int, int], None] | None = None) -> Results:
-    """Simulate, fit, aggregate, fit thickness, then the Monte-Carlo honesty check."""
+def run(config: Config, progress: bool | None = None) -> Results:
+    """Simulate, fit, aggregate, fit thickness, then the Monte-Carlo honesty check;
+    ``progress``: a bar of the protocol and the Monte-Carlo chunks (None: on a terminal only)."""
     cfg = config
     chunk = 20
     n_chunks = -(-cfg.n_seeds // chunk)
-    total = 1 + n_chunks
-    tick = progress or (lambda n, t: None)
+    bar = progress_bar(1 + n_chunks, NAME, "chunks", progress)
     key_data, key_mc = jax.random.split(jax.random.key(cfg.seed))
 
     data, fits, th = _protocol(cfg, key_data)
@@ -132,7 +132,7 @@ def run(config: Config, progress: Callable[[int, int], None] | None = None) -> R
     summary = sensor.aggregate(fits, groups)
     th_summary = sensor.aggregate(np.where(np.asarray(th.ok), np.asarray(th.t), np.nan), groups)
     joint = sim.published_joint()
-    tick(1, total)
+    bar.update(1)
 
     errs, ses, oks = [], [], []
     keys = jax.random.split(key_mc, n_chunks * chunk)
@@ -141,7 +141,8 @@ def run(config: Config, progress: Callable[[int, int], None] | None = None) -> R
         errs.append(np.asarray(e))
         ses.append(np.asarray(s))
         oks.append(np.asarray(o))
-        tick(2 + c, total)
+        bar.update(1)
+    bar.close()
     err = np.concatenate(errs)[: cfg.n_seeds]
     se = np.concatenate(ses)[: cfg.n_seeds]
     ok = np.concatenate(oks)[: cfg.n_seeds]
@@ -209,23 +210,18 @@ def write_csv(results: Results, path: str | Path) -> Path:
         kind="montecarlo", k_N_per_m=r.config.stiffness + r.mc_k_mean_error, n=r.mc_n_fits,
         k_true_N_per_m=r.config.stiffness, se_ratio=r.mc_se_ratio, coverage=r.mc_coverage,
     ))
-    return write_rows(path, COLUMNS, rows, digits=10)
+    return write_table(path, COLUMNS, rows, digits=10)
 
 
 def plot(results: Results, path: str | Path) -> Path:
     """Force–displacement with fits, residuals, k per compression, normalised MC errors."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     r = results
     path = Path(path)
     d, f = np.asarray(r.data.displacement), np.asarray(r.data.force)
     fits = r.fits
     S, C, _ = d.shape
-    fig, ax = plt.subplots(2, 2, figsize=(11, 8))
-    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    fig, ax = figure(2, 2, (11, 8))
+    colors = [f"C{i}" for i in range(10)]  # the default colour cycle
     for s in range(S):
         col = colors[s % len(colors)]
         x = 1e6 * d[s, 0]
@@ -250,14 +246,11 @@ def plot(results: Results, path: str | Path) -> Path:
     ax[1, 1].hist(np.ravel(r.mc_z), bins=40, density=True, alpha=0.7, label="(k − k_true)/SE")
     u = np.linspace(-4, 4, 200)
     ax[1, 1].plot(u, np.exp(-u**2 / 2) / np.sqrt(2 * np.pi), "k-", lw=1, label="N(0, 1)")
-    ax[1, 1].set(xlabel="normalised error", title=(
+    ax[1, 1].set(xlabel="normalised error (k − k_true)/SE", ylabel="probability density", title=(
         f"Monte Carlo ({r.mc_n_fits} fits): SE/scatter {r.mc_se_ratio:.3f}, "
         f"coverage {100 * r.mc_coverage:.1f} %"))
     ax[1, 1].legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def summary_lines(results: Results) -> list[str]:
@@ -277,12 +270,7 @@ def summary_lines(results: Results) -> list[str]:
 
 
 def main(quick: bool = False, out: str | Path = ".") -> list[Path]:
-    cfg = Config.quick() if quick else Config()
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    results = run(cfg)
-    paths = [write_csv(results, out / f"{NAME}.csv"), plot(results, out / f"{NAME}.png")]
-    for line in summary_lines(results):
-        print(line)
-    return paths
-
+    """Run (``quick``: :meth:`Config.quick`), write ``calibration.csv`` and ``calibration.png``
+    into ``out``, print the summary."""
+    return run_and_write(NAME, Config.quick() if quick else Config(), run, write_csv, plot,
+                         summary_lines, out)

@@ -14,10 +14,8 @@ compression end to end on rendered images (two codes per frame, measured by
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import functools
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -29,6 +27,8 @@ import hpjax
 from hpjax import sensor
 from hpjax.sensor import simulate as sim
 
+from ._common import figure, progress_bar, run_and_write, save_figure, significant, write_table
+
 NAME = "compression"
 
 
@@ -36,31 +36,32 @@ NAME = "compression"
 class Config:
     """Study parameters (SI units; pixel size µm/px). Fibre defaults: :class:`FibreContact`."""
 
-    diameter: float = 50e-6
-    contact_length: float = 100e-6
-    modulus: float = 0.5e9
+    diameter: float = 50e-6  # fibre diameter (m)
+    contact_length: float = 100e-6  # contact length along the fibre (m)
+    modulus: float = 0.5e9  # transverse Young's modulus (Pa)
     poisson: float = 0.4
-    slip: float = 2e-6
-    slip_force: float = 1e-3
-    stiffness: float = sim.K_MEASURED
-    n_samples: int = 600
-    contact_sample: float = 150.0
-    step: float = 0.1e-6
-    dt: float = 0.05
-    code_noise: float = 2e-9
-    angle_noise: float = 2e-6
-    reference_noise: float = sim.REFERENCE_NOISE
-    pixel_size: float = 0.5
-    n_baseline: int = 50
-    false_alarm: float = 1e-3
-    tol: float = 0.005
-    n_seeds: int = 100
+    slip: float = 2e-6  # rolling/sliding displacement before the fibre is seated (m)
+    slip_force: float = 1e-3  # force scale of the rigid-body motion (N)
+    stiffness: float = sim.K_MEASURED  # CT-joint stiffness (N/m)
+    n_samples: int = 600  # frames of the compression
+    contact_sample: float = 150.0  # frame of the true contact
+    step: float = 0.1e-6  # robot step per frame (m)
+    dt: float = 0.05  # frame interval (s)
+    code_noise: float = 2e-9  # HP-code position noise per code (m)
+    angle_noise: float = 2e-6  # HP-code angle noise per code (rad)
+    reference_noise: float = sim.REFERENCE_NOISE  # reference force sensor noise (N)
+    pixel_size: float = 0.5  # µm/px
+    n_baseline: int = 50  # force-free frames that set the contact threshold
+    false_alarm: float = 1e-3  # nominal false-alarm probability of the contact rule
+    tol: float = 0.005  # nonlinearity allowed in the stiffness segment (of its force span)
+    n_seeds: int = 100  # Monte-Carlo repetitions
     seed: int = 0
-    rendered: bool = True
-    rendered_steps: int = 12
+    rendered: bool = True  # also run the short compression on rendered images
+    rendered_steps: int = 12  # frames of the rendered run
 
     @classmethod
     def quick(cls) -> Config:
+        """10 Monte-Carlo seeds, no rendered run."""
         return cls(n_seeds=10, rendered=False)
 
     def fibre(self) -> sensor.FibreContact:
@@ -115,14 +116,16 @@ def _batch(cfg: Config, keys):
     return jax.vmap(one)(keys)
 
 
-def run(config: Config, progress: Callable[[int, int], None] | None = None) -> Results:
-    """One detailed compression, a Monte Carlo over ``n_seeds``, the rendered run if enabled."""
+def run(config: Config, progress: bool | None = None) -> Results:
+    """One detailed compression, a Monte Carlo over ``n_seeds``, the rendered run if enabled;
+    ``progress``: a bar of the Monte-Carlo chunks and the rendered run (None: on a terminal
+    only)."""
     cfg = config
     chunk = 25
     n_chunks = -(-cfg.n_seeds // chunk)
-    do_render = cfg.rendered and rendering_available()
+    do_render = cfg.rendered
     total = n_chunks + (1 if do_render else 0)
-    tick = progress or (lambda n, t: None)
+    bar = progress_bar(total, NAME, "chunks", progress)
     key, key_mc, key_r = jax.random.split(jax.random.key(cfg.seed), 3)
 
     # the detailed run is seed `key`, computed with the first Monte-Carlo chunk (one compile)
@@ -135,12 +138,13 @@ def run(config: Config, progress: Callable[[int, int], None] | None = None) -> R
             first = jax.tree.map(lambda a: np.asarray(a[0]), (d, r, f, kt))
         ce.append(np.asarray(r.contact.index - d.contact_index))
         se.append(np.asarray(f.k / kt - 1))
-        tick(1 + c, total)
+        bar.update(1)
     data, reading, fit, k_true = first
     rendered = None
     if do_render:
         rendered = run_rendered(cfg, key=key_r)
-        tick(total, total)
+        bar.update(1)
+    bar.close()
     return Results(
         config=cfg,
         data=data,
@@ -155,11 +159,6 @@ def run(config: Config, progress: Callable[[int, int], None] | None = None) -> R
 
 # ------------------------------------------------------------------------------------------
 # the rendered path: images → hpjax.detect → poses → sensor
-
-
-def rendering_available() -> bool:
-    """True when ``hpjax.render_image`` and ``hpjax.detect`` exist (they are optional here)."""
-    return all(hasattr(hpjax, n) for n in ("render", "detect", "Camera", "HPCode"))
 
 
 @dataclasses.dataclass
@@ -199,8 +198,6 @@ def run_rendered(
     :func:`hpjax.detect`, and turned into force and displacements by :func:`measure` (baseline:
     the frames before ``contact_sample``).
     """
-    if not rendering_available():
-        raise RuntimeError("run_rendered needs hpjax.render_image and hpjax.detect")
     cfg = Config() if config is None else config
     key = jax.random.key(cfg.seed + 1) if key is None else key
     n = cfg.rendered_steps
@@ -270,34 +267,23 @@ COLUMNS = (
 
 
 def write_csv(results: Results, path: str | Path) -> Path:
-    """Time series: measured and true force / displacements, phase labels, and the flags of
-    the detected contact and of the near-linear segment the stiffness was fitted on."""
-    r = results
-    path = Path(path)
-    d, m, fit = r.data, r.reading, r.fit
-    T = len(d.time)
+    """Time series: sample, time (s), true phase, measured and true force and the reference
+    sensor's reading (mN), δy, δm (measured and true), δx (µm), δθ (µrad), and the flags (0/1)
+    of the detected contact and of the near-linear segment the stiffness was fitted on."""
+    d, m, fit = results.data, results.reading, results.fit
     c = int(m.contact.index)
-    with path.open("w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(COLUMNS)
-        for i in range(T):
-            w.writerow([
-                i, f"{d.time[i]:.6g}", sim.PHASES[int(d.phase[i])], f"{1e3 * m.force[i]:.8g}",
-                f"{1e3 * d.force[i]:.8g}", f"{1e3 * d.reference_force[i]:.8g}",
-                f"{1e6 * m.dy[i]:.8g}", f"{1e6 * m.dm[i]:.8g}", f"{1e6 * d.dm[i]:.8g}",
-                f"{1e6 * m.dx[i]:.8g}", f"{1e6 * m.dtheta[i]:.8g}", int(c >= 0 and i >= c),
-                int(i >= int(fit.start)),
-            ])
-    return path
+    rows = [dict(sample=i, time_s=significant(d.time[i], 6),
+                 phase_true=sim.PHASES[int(d.phase[i])], force_mN=1e3 * m.force[i],
+                 force_true_mN=1e3 * d.force[i], reference_force_mN=1e3 * d.reference_force[i],
+                 dy_um=1e6 * m.dy[i], dm_um=1e6 * m.dm[i], dm_true_um=1e6 * d.dm[i],
+                 dx_um=1e6 * m.dx[i], dtheta_urad=1e6 * m.dtheta[i],
+                 in_contact=int(c >= 0 and i >= c), in_segment=int(i >= int(fit.start)))
+            for i in range(len(d.time))]
+    return write_table(path, COLUMNS, rows, digits=8)
 
 
 def plot(results: Results, path: str | Path) -> Path:
     """Force–displacement (F vs δm), and force, δy/δm, δx, δθ vs time (published figures)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     r = results
     path = Path(path)
     d, m, fit = r.data, r.reading, r.fit
@@ -305,7 +291,7 @@ def plot(results: Results, path: str | Path) -> Path:
     c = int(m.contact.index)
     seg = np.arange(len(t)) >= int(fit.start)
     after = np.arange(len(t)) >= max(c, 0)
-    fig, ax = plt.subplots(2, 3, figsize=(14, 7.5))
+    fig, ax = figure(2, 3, (14, 7.5))
     a = ax[0, 0]
     a.plot(1e6 * m.dm[after], 1e3 * m.force[after], ".", ms=2, label="measured")
     a.plot(1e6 * m.dm[seg], 1e3 * (fit.intercept + fit.k * m.dm[seg]), "r-", lw=1,
@@ -342,10 +328,7 @@ def plot(results: Results, path: str | Path) -> Path:
         f"{100 * np.mean(r.mc_stiffness_error):+.2f} ± {100 * np.std(r.mc_stiffness_error):.2f} % "
         f"over {len(r.mc_stiffness_error)} seeds"
     )
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def summary_lines(results: Results) -> list[str]:
@@ -372,28 +355,29 @@ def summary_lines(results: Results) -> list[str]:
     return lines
 
 
+RENDERED_COLUMNS = ("frame", "dy_true_um", "dy_um", "dm_true_um", "dm_um", "force_true_mN",
+                    "force_mN")
+
+
 def write_rendered_csv(rendered: RenderedResults, path: str | Path) -> Path:
-    path = Path(path)
-    with path.open("w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(["frame", "dy_true_um", "dy_um", "dm_true_um", "dm_um", "force_true_mN",
-                    "force_mN"])
-        for i in range(len(rendered.dy)):
-            w.writerow([i, f"{1e6 * rendered.dy_true[i]:.8g}", f"{1e6 * rendered.dy[i]:.8g}",
-                        f"{1e6 * rendered.dm_true[i]:.8g}", f"{1e6 * rendered.dm[i]:.8g}",
-                        f"{1e3 * rendered.force_true[i]:.8g}", f"{1e3 * rendered.force[i]:.8g}"])
-    return path
+    """Per rendered frame: true and measured δy, δm (µm) and force (mN)."""
+    r = rendered
+    rows = [dict(frame=i, dy_true_um=1e6 * r.dy_true[i], dy_um=1e6 * r.dy[i],
+                 dm_true_um=1e6 * r.dm_true[i], dm_um=1e6 * r.dm[i],
+                 force_true_mN=1e3 * r.force_true[i], force_mN=1e3 * r.force[i])
+            for i in range(len(r.dy))]
+    return write_table(path, RENDERED_COLUMNS, rows, digits=8)
+
+
+def _rendered_file(results: Results, out: Path) -> list[Path]:
+    if results.rendered is None:
+        return []
+    return [write_rendered_csv(results.rendered, out / f"{NAME}_rendered.csv")]
 
 
 def main(quick: bool = False, out: str | Path = ".") -> list[Path]:
-    cfg = Config.quick() if quick else Config()
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    results = run(cfg)
-    paths = [write_csv(results, out / f"{NAME}.csv"), plot(results, out / f"{NAME}.png")]
-    if results.rendered is not None:
-        paths.append(write_rendered_csv(results.rendered, out / f"{NAME}_rendered.csv"))
-    for line in summary_lines(results):
-        print(line)
-    return paths
-
+    """Run (``quick``: :meth:`Config.quick`), write ``compression.csv``, ``compression.png``
+    (and ``compression_rendered.csv`` when the rendered run ran) into ``out``, print the
+    summary."""
+    return run_and_write(NAME, Config.quick() if quick else Config(), run, write_csv, plot,
+                         summary_lines, out, extra=_rendered_file)

@@ -29,11 +29,10 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from hpjax._progress import Progress
 from hpjax.estimate import centroid_centre
 
 from . import _microscope as mic
-from ._common import run_and_write, write_rows
+from ._common import figure, progress_bar, run_and_write, save_figure, write_table
 
 NAME = "methods"
 METHODS = ("finder", "centroid", "phase")
@@ -84,8 +83,9 @@ class Results:
     wall_s: float
 
 
-def run(config: Config, progress: bool = True) -> Results:
-    """Render each step once, expose its frames, measure every frame by the three methods."""
+def run(config: Config, progress: bool | None = None) -> Results:
+    """Render each step once, expose its frames, measure every frame by the three methods;
+    ``progress``: a bar of the frames measured (None: on a terminal only)."""
     import time as _time
 
     cfg = config
@@ -100,7 +100,7 @@ def run(config: Config, progress: bool = True) -> Results:
     shake = mic.jitter(k_jit, n, cfg.jitter_nm)  # px
     signals = {}
     xs = {m: np.empty(n) for m in METHODS}
-    with Progress(n, NAME, unit="frames", enabled=progress) as bar:
+    with progress_bar(n, NAME, "frames", progress) as bar:
         for s, level in enumerate(levels):
             if level not in signals:
                 signals[level] = mic.signal(mic.pose_at(level))
@@ -182,18 +182,13 @@ def write_csv(results: Results, path: str | Path) -> Path:
     for m in METHODS:
         rows.append(dict(kind="summary", method=m, smallest_resolved_nm=r.smallest[m],
                          noise_std_nm=r.noise_std[m], condition=condition(r.config)))
-    return write_rows(path, COLUMNS, rows, digits=6)
+    return write_table(path, COLUMNS, rows, digits=6)
 
 
 def plot(results: Results, path: str | Path) -> Path:
     """Fig. 5: x(t) of the three methods against the commanded signal; step ratio vs amplitude."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     r, path = results, Path(path)
-    fig, ax = plt.subplots(1, 2, figsize=(13, 5), gridspec_kw=dict(width_ratios=[2.2, 1]))
+    fig, ax = figure(1, 2, (13, 5), gridspec_kw=dict(width_ratios=[2.2, 1]))
     span = max(r.config.amplitudes_nm)
     for i, m in enumerate(METHODS):
         off = -1.6 * span * i
@@ -217,10 +212,7 @@ def plot(results: Results, path: str | Path) -> Path:
     text = condition(r.config)
     cut = text.find("; shot")
     fig.suptitle(text[:cut] + "\n" + text[cut + 2:], fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def summary_lines(results: Results) -> list[str]:
@@ -234,9 +226,8 @@ def summary_lines(results: Results) -> list[str]:
     return out
 
 
-def main(quick: bool = False, out: str | Path = ".", devices: int | None = None) -> list[Path]:
-    """Run, write ``methods.csv`` and ``methods.png`` into ``out``; ``devices`` is unused (the
-    frames are measured one snapshot batch at a time)."""
-    cfg = Config.quick() if quick else Config()
-    return run_and_write(NAME, cfg, run, write_csv, plot, summary_lines, out)
-
+def main(quick: bool = False, out: str | Path = ".") -> list[Path]:
+    """Run (``quick``: :meth:`Config.quick`), write ``methods.csv`` and ``methods.png`` into
+    ``out``, print the summary."""
+    return run_and_write(NAME, Config.quick() if quick else Config(), run, write_csv, plot,
+                         summary_lines, out)

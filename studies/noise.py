@@ -36,10 +36,9 @@ import jax
 import numpy as np
 
 import hpjax
-from hpjax._progress import Progress
 
 from . import _microscope as mic
-from ._common import run_and_write, write_rows
+from ._common import figure, progress_bar, run_and_write, save_figure, write_table
 
 NAME = "noise"
 PUBLISHED_STD = (1.8, 2.4, 4.56)
@@ -54,25 +53,27 @@ class Config:
     ``gain``/``jitter_nm``, the values of a full run, ``studies/_microscope.py``)."""
 
     calibrate: bool = True
-    gain_ref: float = 0.2
-    n_pilot: int = 48
-    gain: float = mic.GAIN
-    jitter_nm: tuple[float, float] = mic.JITTER
-    read_noise: float = mic.READ_NOISE
-    n_static: int = 100
-    range_um: float = 10.0
-    n_linear: int = 21
-    n_rotation: int = 24
-    step_nm: float = 5.0
-    step_urad: float = 10.0
-    n_steps: int = 4
-    step_frames: int = 20
-    threshold: float = 3.0
-    ideal: bool = True
+    gain_ref: float = 0.2  # e⁻/DN of the pilot run
+    n_pilot: int = 48  # frames of the pilot run
+    gain: float = mic.GAIN  # e⁻/DN when not calibrated
+    jitter_nm: tuple[float, float] = mic.JITTER  # stage jitter std x, y (nm), not calibrated
+    read_noise: float = mic.READ_NOISE  # DN
+    n_static: int = 100  # frames of the static test
+    range_um: float = 10.0  # linearity range in x (µm)
+    n_linear: int = 21  # positions over range_um
+    n_rotation: int = 24  # angles over a turn
+    step_nm: float = 5.0  # x step (nm)
+    step_urad: float = 10.0  # θ step (µrad)
+    n_steps: int = 4  # levels per axis (0, step, 0, step, …)
+    step_frames: int = 20  # frames per level
+    threshold: float = 3.0  # resolved: |Δ| > threshold × its standard error
+    ideal: bool = True  # also measure the noise-free image at every linearity point
     seed: int = 0
 
     @classmethod
     def quick(cls) -> Config:
+        """No pilot (the full run's gain and jitter), 12 static frames, 3 + 3 linearity points
+        (noisy and noise-free), two 8-frame levels per axis."""
         return cls(calibrate=False, n_static=12, n_linear=3, n_rotation=3, n_steps=2,
                    step_frames=8, ideal=False)
 
@@ -116,25 +117,14 @@ def _frames(pose, key, n, cam, shape=mic.SHAPE):
     return mic.exposures(sig, key, n, cam), sig
 
 
-def run(config: Config, progress: bool = True) -> Results:
-    cfg = config
-    t0 = _time.perf_counter()
-    key = jax.random.key(cfg.seed)
-    code = mic.code()
-    pose0 = mic.pose_at()
-    per_point = 2 if cfg.ideal else 1
-    n_total = ((cfg.n_pilot if cfg.calibrate else 0) + cfg.n_static
-               + per_point * (cfg.n_linear + cfg.n_rotation) + 2 * cfg.n_steps * cfg.step_frames)
-    bar = Progress(n_total, NAME, unit="frames", enabled=progress)
-    calib = {}
-    sig0 = mic.signal(pose0)
-
-    # 1. noise model ------------------------------------------------------------------------
+def _noise_model(cfg: Config, key, code, cam_of, bar):
+    """Section 1: the gain (e⁻/DN), stage jitter (nm, x and y), the camera CRLB at the gain
+    (px, px, rad) and the calibration rows (a pilot run when ``cfg.calibrate``)."""
+    pose0, calib, eff = mic.pose_at(), {}, None
     if cfg.calibrate:
-        cam_ref = mic.camera(gain=cfg.gain_ref, read_noise=cfg.read_noise)
+        cam_ref = cam_of(cfg.gain_ref)
         bound_ref = np.asarray(hpjax.crlb(code, pose0, cam_ref).std[:3])
-        key, sub = jax.random.split(key)
-        frames = mic.exposures(sig0, sub, cfg.n_pilot, cam_ref)
+        frames = mic.exposures(mic.signal(pose0), key, cfg.n_pilot, cam_ref)
         pilot = mic.phase(frames, mic.coarse(frames[0]))
         bar.update(cfg.n_pilot)
         sd_ref = np.nanstd(pilot, axis=0, ddof=1)
@@ -146,84 +136,76 @@ def run(config: Config, progress: bool = True) -> Results:
                      pilot_std_theta_urad=sd_ref[2] * 1e6,
                      efficiency_x=eff[0], efficiency_y=eff[1], efficiency_theta=eff[2])
     else:
-        gain, eff = float(cfg.gain), None
-    cam = mic.camera(gain=gain, read_noise=cfg.read_noise)
-    bound = np.asarray(hpjax.crlb(code, pose0, cam).std[:3])
+        gain = float(cfg.gain)
+    bound = np.asarray(hpjax.crlb(code, pose0, cam_of(gain)).std[:3])
     calib.update(gain_e_per_DN=gain, electrons_dot=gain * (mic.BACKGROUND + mic.CONTRAST),
                  electrons_background=gain * mic.BACKGROUND, read_noise_DN=cfg.read_noise,
                  crlb_x_nm=bound[0] * mic.PIXEL_SIZE * 1e3,
                  crlb_y_nm=bound[1] * mic.PIXEL_SIZE * 1e3, crlb_theta_urad=bound[2] * 1e6)
-    if eff is not None:
-        cam_pred = eff * bound * np.array([mic.PIXEL_SIZE * 1e3, mic.PIXEL_SIZE * 1e3, 1e6])
-        jit = tuple(float(np.sqrt(max(p**2 - c**2, 0.0)))
-                    for p, c in zip(PUBLISHED_STD[:2], cam_pred[:2], strict=True))
-        # camera noise alone at the mean published position std: its angle std
-        pos = np.mean(PUBLISHED_STD[:2])
-        calib.update(camera_x_nm=cam_pred[0], camera_y_nm=cam_pred[1],
-                     camera_theta_urad=cam_pred[2], jitter_x_nm=jit[0], jitter_y_nm=jit[1],
-                     camera_only_theta_urad=cam_pred[2] * pos / np.mean(cam_pred[:2]))
-    else:
+    if eff is None:
         jit = tuple(cfg.jitter_nm)
         calib.update(jitter_x_nm=jit[0], jitter_y_nm=jit[1])
+        return gain, jit, bound, calib
+    cam_pred = eff * bound * np.array([mic.PIXEL_SIZE * 1e3, mic.PIXEL_SIZE * 1e3, 1e6])
+    jit = tuple(float(np.sqrt(max(p**2 - c**2, 0.0)))
+                for p, c in zip(PUBLISHED_STD[:2], cam_pred[:2], strict=True))
+    # camera noise alone at the mean published position std: its angle std
+    pos = np.mean(PUBLISHED_STD[:2])
+    calib.update(camera_x_nm=cam_pred[0], camera_y_nm=cam_pred[1],
+                 camera_theta_urad=cam_pred[2], jitter_x_nm=jit[0], jitter_y_nm=jit[1],
+                 camera_only_theta_urad=cam_pred[2] * pos / np.mean(cam_pred[:2]))
+    return gain, jit, bound, calib
 
-    # 2. static --------------------------------------------------------------------------
-    key, k1, k2 = jax.random.split(key, 3)
-    frames = mic.exposures(sig0, k1, cfg.n_static, cam)
-    rough0 = mic.coarse(frames[0])
-    st = mic.phase(frames, rough0)
-    st[:, :2] += mic.jitter(k2, cfg.n_static, jit)
-    bar.update(cfg.n_static)
-    static = (st - np.nanmean(st, axis=0)) * np.array([mic.PIXEL_SIZE * 1e3,
-                                                        mic.PIXEL_SIZE * 1e3, 1e6])
-    static_std = _std3(st)
 
-    # 3. linearity -------------------------------------------------------------------------
-    linear = {}
+def _points(cfg: Config, key, poses, cam, shape, n_keys: int, bar):
+    """One noisy frame per pose (and its noise-free image when ``cfg.ideal``) measured; returns
+    the next key, the noisy and noise-free (NaN when not measured) poses (n, 3) (px, rad), and
+    ``n_keys`` − 1 further keys per pose."""
+    n_img = 2 if cfg.ideal else 1
+    meas, ideal, extra = [], [], []
+    for pose in poses:
+        key, k_frame, *more = jax.random.split(key, n_keys + 1)
+        fr, sig = _frames(pose, k_frame, 1, cam, shape)
+        both = mic.phase(np.stack([fr[0], np.asarray(sig)][:n_img]), mic.coarse(fr[0]))
+        meas.append(both[0])
+        ideal.append(both[-1] if cfg.ideal else np.full(3, np.nan))
+        extra.append(more)
+        bar.update(n_img)
+    return key, np.array(meas), np.array(ideal), extra
+
+
+def _line(commanded, measured, ideal, span, scale, unit):
+    """Linearity of ``measured`` and ``ideal`` against ``commanded`` (same units, ``span`` the
+    range): residuals from the best-fit line and the largest as % of the range; values in the
+    table scaled by ``scale`` to ``unit``."""
+    res, res_i = _line_residual(commanded, measured), _line_residual(commanded, ideal)
+    return dict(commanded=commanded * scale, measured=measured * scale, residual=res * scale,
+                ideal_residual=res_i * scale, error_pct=100 * _max_abs(res) / span,
+                ideal_error_pct=100 * _max_abs(res_i) / span, unit=unit)
+
+
+def _linearity(cfg: Config, key, cam, jit, bar):
+    """Section 2: x over ``range_um`` (nm) and θ over a turn (µrad), one frame per position."""
     xs_nm = np.linspace(0.0, cfg.range_um * 1e3, cfg.n_linear)
-    meas, ideal = [], []
-    for xn in xs_nm:
-        key, k1, k2 = jax.random.split(key, 3)
-        fr, sig = _frames(mic.pose_at(xn), k1, 1, cam)
-        r = mic.coarse(fr[0])
-        both = mic.phase(np.stack([fr[0], np.asarray(sig)][:per_point]), r)
-        meas.append(both[0, 0] + mic.jitter(k2, 1, jit)[0, 0])
-        ideal.append(both[-1, 0] if cfg.ideal else np.nan)
-        bar.update(per_point)
-    for name, c, m_px, ideal_px, scale, span in (
-        ("x", xs_nm, np.array(meas), np.array(ideal), mic.PIXEL_SIZE * 1e3, cfg.range_um * 1e3),
-    ):
-        m = (m_px - m_px[0]) * scale
-        mi = (ideal_px - ideal_px[0]) * scale
-        res, res_i = _line_residual(c, m), _line_residual(c, mi)
-        linear[name] = dict(commanded=c, measured=m, residual=res, ideal_residual=res_i,
-                            error_pct=100 * _max_abs(res) / span,
-                            ideal_error_pct=100 * _max_abs(res_i) / span, unit="nm")
+    key, meas, ideal, extra = _points(cfg, key, [mic.pose_at(xn) for xn in xs_nm], cam,
+                                      mic.SHAPE, 2, bar)
+    m = meas[:, 0] + np.array([mic.jitter(k2, 1, jit)[0, 0] for (k2,) in extra])
+    nm = mic.PIXEL_SIZE * 1e3
+    linear = dict(x=_line(xs_nm, (m - m[0]) * nm, (ideal[:, 0] - ideal[0, 0]) * nm,
+                          cfg.range_um * 1e3, 1.0, "nm"))
     rot_centre = (mic.ROTATION_SHAPE[1] / 2 + 0.31, mic.ROTATION_SHAPE[0] / 2 - 0.27)
     th = 0.01 + 2 * np.pi * np.arange(cfg.n_rotation) / cfg.n_rotation
-    meas, ideal = [], []
-    for t in th:
-        key, k1 = jax.random.split(key)
-        fr, sig = _frames(mic.pose_at(0.0, float(t) - 0.01, centre=rot_centre), k1, 1, cam,
-                          mic.ROTATION_SHAPE)
-        r = mic.coarse(fr[0])
-        both = mic.phase(np.stack([fr[0], np.asarray(sig)][:per_point]), r)
-        meas.append(both[0, 2])
-        ideal.append(both[-1, 2] if cfg.ideal else np.nan)
-        bar.update(per_point)
-    for name, m_rad in (("theta", (np.array(meas), np.array(ideal))),):
-        # measured θ, continuous over the turn (rad): unwrap the error, not θ itself
-        m = np.angle(np.exp(1j * (m_rad[0] - th))) + th
-        mi = np.angle(np.exp(1j * (m_rad[1] - th))) + th
-        res, res_i = _line_residual(th, m), _line_residual(th, mi)
-        linear[name] = dict(commanded=th * 1e6, measured=m * 1e6, residual=res * 1e6,
-                            ideal_residual=res_i * 1e6,
-                            error_pct=100 * _max_abs(res) / (2 * np.pi),
-                            ideal_error_pct=100 * _max_abs(res_i) / (2 * np.pi),
-                            unit="urad")
+    poses = [mic.pose_at(0.0, float(t) - 0.01, centre=rot_centre) for t in th]
+    key, meas, ideal, _ = _points(cfg, key, poses, cam, mic.ROTATION_SHAPE, 1, bar)
+    # measured θ, continuous over the turn (rad): unwrap the error, not θ itself
+    m, mi = (np.angle(np.exp(1j * (v[:, 2] - th))) + th for v in (meas, ideal))
+    linear["theta"] = _line(th, m, mi, 2 * np.pi, 1e6, "urad")
+    return key, linear
 
-    # 4. steps ---------------------------------------------------------------------------
-    steps = {}
-    nf = cfg.step_frames
+
+def _steps(cfg: Config, key, cam, jit, bar):
+    """Section 3: ``step_nm`` (x) and ``step_urad`` (θ) square steps, ``step_frames`` each."""
+    steps, nf = {}, cfg.step_frames
     for axis, amp in (("x", cfg.step_nm), ("theta", cfg.step_urad)):
         levels = np.array([amp * (k % 2) for k in range(cfg.n_steps)])
         vals = []
@@ -249,9 +231,37 @@ def run(config: Config, progress: bool = True) -> Results:
         steps[axis] = dict(commanded=np.repeat(levels, nf), measured=vals.reshape(-1),
                            amplitude=amp, rows=rows, unit="nm" if axis == "x" else "urad",
                            resolved=all(r["resolved"] for r in rows))
-    bar.close()
+    return steps
+
+
+def run(config: Config, progress: bool | None = None) -> Results:
+    """The noise model, the static frames, linearity and steps; ``progress``: a bar of the
+    frames measured (None: on a terminal only)."""
+    cfg = config
+    t0 = _time.perf_counter()
+    key = jax.random.key(cfg.seed)
+    n_total = ((cfg.n_pilot if cfg.calibrate else 0) + cfg.n_static
+               + (2 if cfg.ideal else 1) * (cfg.n_linear + cfg.n_rotation)
+               + 2 * cfg.n_steps * cfg.step_frames)
+
+    def cam_of(gain):
+        return mic.camera(gain=gain, read_noise=cfg.read_noise)
+
+    with progress_bar(n_total, NAME, "frames", progress) as bar:
+        key, sub = jax.random.split(key) if cfg.calibrate else (key, None)
+        gain, jit, bound, calib = _noise_model(cfg, sub, mic.code(), cam_of, bar)
+        cam = cam_of(gain)
+        key, k1, k2 = jax.random.split(key, 3)
+        frames = mic.exposures(mic.signal(mic.pose_at()), k1, cfg.n_static, cam)
+        st = mic.phase(frames, mic.coarse(frames[0]))
+        st[:, :2] += mic.jitter(k2, cfg.n_static, jit)
+        bar.update(cfg.n_static)
+        key, linear = _linearity(cfg, key, cam, jit, bar)
+        steps = _steps(cfg, key, cam, jit, bar)
+    static = (st - np.nanmean(st, axis=0)) * np.array([mic.PIXEL_SIZE * 1e3,
+                                                        mic.PIXEL_SIZE * 1e3, 1e6])
     return Results(config=cfg, gain=gain, jitter_nm=jit, crlb=bound, calibration=calib,
-                   static=static, static_std=static_std, linear=linear, steps=steps,
+                   static=static, static_std=_std3(st), linear=linear, steps=steps,
                    wall_s=_time.perf_counter() - t0)
 
 
@@ -294,7 +304,7 @@ def write_csv(results: Results, path: str | Path) -> Path:
                              measured=row["delta"], value=row["within_std"], unit=st["unit"],
                              ratio=row["ratio_std"], ratio_se=row["ratio_se"],
                              resolved=int(row["resolved"])))
-    return write_rows(path, COLUMNS, rows, digits=8)
+    return write_table(path, COLUMNS, rows, digits=8)
 
 
 def caption(r: Results) -> str:
@@ -307,13 +317,8 @@ def caption(r: Results) -> str:
 
 def plot(results: Results, path: str | Path) -> Path:
     """Table I / Fig. 6: static scatter, linearity residuals (x, θ), 5 nm and 10 µrad steps."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     r, path = results, Path(path)
-    fig, ax = plt.subplots(2, 3, figsize=(15, 8))
+    fig, ax = figure(2, 3, (15, 8))
     s = r.static
     ax[0, 0].plot(s[:, 0], s[:, 1], ".", ms=3)
     ax[0, 0].set(xlabel="x (nm)", ylabel="y (nm)", aspect="equal", title=(
@@ -341,10 +346,7 @@ def plot(results: Results, path: str | Path) -> Path:
             f"{st['amplitude']:g} {st['unit']} steps: "
             f"{'resolved' if st['resolved'] else 'NOT resolved'} (worst |Δ|/SE {worst:.1f})"))
     fig.suptitle(caption(r), fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def summary_lines(results: Results) -> list[str]:
@@ -370,8 +372,8 @@ def summary_lines(results: Results) -> list[str]:
     return out
 
 
-def main(quick: bool = False, out: str | Path = ".", devices: int | None = None) -> list[Path]:
-    """Run, write ``noise.csv`` and ``noise.png`` into ``out`` (``devices`` is unused)."""
-    cfg = Config.quick() if quick else Config()
-    return run_and_write(NAME, cfg, run, write_csv, plot, summary_lines, out)
-
+def main(quick: bool = False, out: str | Path = ".") -> list[Path]:
+    """Run (``quick``: :meth:`Config.quick`), write ``noise.csv`` and ``noise.png`` into ``out``,
+    print the summary."""
+    return run_and_write(NAME, Config.quick() if quick else Config(), run, write_csv, plot,
+                         summary_lines, out)

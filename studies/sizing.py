@@ -45,10 +45,9 @@ import jax.numpy as jnp
 import numpy as np
 
 import hpjax
-from hpjax._progress import Progress
 from hpjax.render import expose
 
-from ._common import run_and_write, study_mesh, write_rows
+from ._common import figure, progress_bar, run_and_write, save_figure, study_mesh, write_table
 
 NAME = "sizing"
 
@@ -253,12 +252,13 @@ def _std(e):
     return np.sqrt(np.mean(e**2, axis=-2))  # rms about the truth (the error's std and bias)
 
 
-def run(config: Config, progress: bool = True, devices=None) -> Results:
+def run(config: Config, progress: bool | None = None, devices=None) -> Results:
     """The sweep (perfect and noisy), the bound, and the ML refinement, count by count.
 
     ``devices`` (an int N, a sequence of devices or a :class:`jax.sharding.Mesh`; None: one
     device) shards each count's sweep over a 1-D mesh (:func:`hpjax.sharded_map`); the numbers
     are identical to one device's. The CRLB and the ML refinement run on one device.
+    ``progress``: a bar of the counts done (None: on a terminal only).
     """
     cfg = config
     mesh = None if devices is None else hpjax.device_mesh(devices)
@@ -273,7 +273,7 @@ def run(config: Config, progress: bool = True, devices=None) -> Results:
     rok = np.zeros((P, cfg.n_refine), bool)
     bounds = np.empty((P, 3))
     t_sweep = t_crlb = t_ref = 0.0
-    with Progress(P, NAME, unit="counts", enabled=progress) as bar:
+    with progress_bar(P, NAME, "counts", progress) as bar:
         for i, p in enumerate(cfg.periods):
             key, kp, kn = jax.random.split(key, 3)
             truth, rough = poses(cfg, p, kp)
@@ -361,21 +361,16 @@ def write_csv(results: Results, path: str | Path) -> Path:
     over the poses, the CRLB (for "perfect": the bound of 12-bit rounding noise alone), the
     ratios, and what the noise is."""
     path = Path(path)
-    return write_rows(path, COLUMNS, table(results), digits=6)
+    return write_table(path, COLUMNS, table(results), digits=6)
 
 
 def plot(results: Results, path: str | Path) -> Path:
     """Fig. 4: rms position and angle error vs periods, perfect/noisy/refined, with the CRLB."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     r = results
     cfg = r.config
     path = Path(path)
     rows = table(r)
-    fig, ax = plt.subplots(1, 2, figsize=(13, 5.5))
+    fig, ax = figure(1, 2, (13, 5.5))
     P = r.periods
 
     def col(cond, name):
@@ -406,10 +401,7 @@ def plot(results: Results, path: str | Path) -> Path:
         text += f" (ML refinement: {cfg.n_refine} poses of its own)"
     cut = text.find("; noisy")
     fig.suptitle(text[:cut] + "\n" + text[cut + 2:], fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def summary_lines(results: Results) -> list[str]:
@@ -434,11 +426,10 @@ def summary_lines(results: Results) -> list[str]:
 
 
 def main(quick: bool = False, out: str | Path = ".", devices: int | None = None) -> list[Path]:
-    """Run, write ``sizing.csv`` and ``sizing.png`` into ``out`` and print the table and the
-    wall time. ``devices`` N shards the sweep over N devices (on a CPU, N CPU devices are set
-    up when JAX has not started yet: :func:`hpjax_studies._common.study_mesh`); same numbers."""
-    cfg = Config.quick() if quick else Config()
-    mesh = study_mesh(devices)
-    return run_and_write(NAME, cfg, functools.partial(run, devices=mesh), write_csv, plot,
+    """Run (``quick``: :meth:`Config.quick`), write ``sizing.csv`` and ``sizing.png`` into
+    ``out``, print the table and the wall time. ``devices`` N shards the sweep over N devices
+    (on a CPU, N CPU devices are set up when JAX has not started yet:
+    :func:`hpjax_studies._common.study_mesh`); same numbers."""
+    run_on = functools.partial(run, devices=study_mesh(devices))
+    return run_and_write(NAME, Config.quick() if quick else Config(), run_on, write_csv, plot,
                          summary_lines, out)
-

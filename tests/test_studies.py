@@ -7,6 +7,7 @@ published values; the full runs are ``@pytest.mark.slow``.
 
 import csv
 import dataclasses
+import importlib
 import math
 import pkgutil
 import tomllib
@@ -18,8 +19,6 @@ import pytest
 import hpjax_studies
 from hpjax_studies import methods, noise, sizing
 
-STUDIES = (methods, noise, sizing)
-
 
 def _rows(path):
     with open(path, newline="") as fh:
@@ -30,14 +29,23 @@ def _f(v):
     return float(v) if v not in ("", None) else math.nan
 
 
-def test_study_contract():
-    for mod in STUDIES:
-        cfg = mod.Config.quick()
-        assert dataclasses.is_dataclass(cfg) and isinstance(cfg, mod.Config)
-        with pytest.raises(dataclasses.FrozenInstanceError):
-            cfg.seed = 3
-        for name in ("run", "write_csv", "plot", "main"):
-            assert callable(getattr(mod, name))
+@pytest.mark.parametrize("name", sorted(hpjax_studies.available()))
+def test_study_contract(name):
+    """Every study: a frozen Config with a quick form, run / write_csv / plot / summary_lines /
+    main."""
+    mod = importlib.import_module(f"hpjax_studies.{name}")
+    cfg = mod.Config.quick()
+    assert dataclasses.is_dataclass(cfg) and isinstance(cfg, mod.Config)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cfg.seed = 3
+    for fn in ("run", "write_csv", "plot", "summary_lines", "main"):
+        assert callable(getattr(mod, fn))
+
+
+def _quick(tmp_path_factory, name):
+    """The quick study through the registry: its paths and CSV rows."""
+    paths = hpjax_studies.run(name, quick=True, out=tmp_path_factory.mktemp(name))
+    return paths, _rows(paths[0])
 
 
 def test_registry_lists_every_study():
@@ -72,9 +80,7 @@ def test_packaging_lists_every_subpackage():
 # -- methods (Fig. 5) ------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def methods_quick(tmp_path_factory):
-    out = tmp_path_factory.mktemp("methods")
-    paths = methods.main(quick=True, out=out)
-    return paths, _rows(paths[0])
+    return _quick(tmp_path_factory, "methods")
 
 
 def test_methods_quick_files(methods_quick):
@@ -123,9 +129,7 @@ def test_methods_full(tmp_path):
 # -- noise (Table I, Fig. 6) -----------------------------------------------------------------
 @pytest.fixture(scope="module")
 def noise_quick(tmp_path_factory):
-    out = tmp_path_factory.mktemp("noise")
-    paths = noise.main(quick=True, out=out)
-    return paths, _rows(paths[0])
+    return _quick(tmp_path_factory, "noise")
 
 
 def test_noise_quick(noise_quick):
@@ -169,13 +173,11 @@ def test_dot_patch_layout():
 
 @pytest.fixture(scope="module")
 def sizing_quick(tmp_path_factory):
-    out = tmp_path_factory.mktemp("sizing")
-    paths = sizing.main(quick=True, out=out)
-    return paths, _rows(paths[0])
+    return _quick(tmp_path_factory, "sizing")
 
 
 def test_sizing_quick(sizing_quick):
-    """P = 5 and 17, 24 poses: perfect < 1e-3 px at P = 5 (issue: 0.01), ≤ 1e-4 px / 5e-6 rad at 17;
+    """P = 5 and 17, 24 poses: perfect < 1e-3 px at P = 5 (target 0.01), ≤ 1e-4 px / 5e-6 rad at 17;
     noisy estimator and ML refinement against the CRLB (loose bars: 24 and 12 poses)."""
     paths, rows = sizing_quick
     assert [p.name for p in paths] == ["sizing.csv", "sizing.png"]
@@ -213,7 +215,7 @@ def test_sizing_full(tmp_path):
     for p in (q for q in periods if (q, "refined") in row):
         g = row[p, "refined"]
         assert max(_f(g[f"ratio_{ax}"]) for ax in ("x", "y", "theta")) <= 1.5, p
-    # the issue's targets: the estimator within 1.4× (x, y) and 1.8× (θ) of the bound at every
+    # the targets: the estimator within 1.4× (x, y) and 1.8× (θ) of the bound at every
     # count, the refinement within 1.1× (measured ≤ 1.28 / 1.29 and 0.98–1.05, 400 poses)
     missed = [(p, c, ax, round(_f(row[p, c][f"ratio_{ax}"]), 2)) for (p, c) in row
               if c in ("noisy", "refined") for ax in ("x", "y", "theta")

@@ -1,4 +1,4 @@
-"""The sensor studies (issue 4): studies/calibration.py and studies/compression.py."""
+"""The sensor studies: calibration and compression."""
 
 import csv
 import dataclasses
@@ -14,6 +14,7 @@ if "hpjax.sensor" not in sys.modules:  # until hpjax/__init__ imports it under c
 
     with install_import_hook("hpjax.sensor", "beartype.beartype"):
         import hpjax.sensor  # noqa: F401
+import hpjax_studies  # noqa: E402
 from hpjax import sensor  # noqa: E402
 from hpjax_studies import calibration, compression  # noqa: E402
 
@@ -23,19 +24,12 @@ def _rows(path):
         return list(csv.DictReader(fh))
 
 
-def test_study_contract():
-    for mod in (calibration, compression):
-        cfg = mod.Config.quick()
-        assert dataclasses.is_dataclass(cfg) and isinstance(cfg, mod.Config)
-        with pytest.raises(dataclasses.FrozenInstanceError):
-            cfg.seed = 3
-        for name in ("run", "write_csv", "plot", "main"):
-            assert callable(getattr(mod, name))
-
-
 def test_calibration_study_quick(tmp_path, capsys):
-    paths = calibration.main(quick=True, out=tmp_path)
-    assert [p.name for p in paths] == ["calibration.csv", "calibration.png"]
+    res = calibration.run(calibration.Config.quick(), progress=True)
+    assert "calibration" in capsys.readouterr().err  # the tqdm bar of the chunks
+    assert res.summary.overall.n == 60
+    paths = [calibration.write_csv(res, tmp_path / "calibration.csv"),
+             calibration.plot(res, tmp_path / "calibration.png")]
     assert all(p.is_file() and p.stat().st_size > 0 for p in paths)
     rows = _rows(paths[0])
     fits = [r for r in rows if r["kind"] == "fit"]
@@ -51,20 +45,12 @@ def test_calibration_study_quick(tmp_path, capsys):
     assert 0.63 <= float(mc["coverage"]) <= 0.73
     for r in fits:
         assert 0.2 < float(r["residual_rms_mN"]) < 0.35  # ≈ the 0.27 mN reference noise
-    out = capsys.readouterr().out
+    out = "\n".join(calibration.summary_lines(res))
     assert "k = 667" in out and "Monte Carlo" in out
 
 
-def test_calibration_run_reports_progress():
-    seen = []
-    res = calibration.run(calibration.Config.quick(), progress=lambda n, t: seen.append((n, t)))
-    assert seen and seen[-1][0] == seen[-1][1]
-    assert [n for n, _ in seen] == sorted(n for n, _ in seen)
-    assert res.summary.overall.n == 60
-
-
 def test_compression_study_quick(tmp_path, capsys):
-    paths = compression.main(quick=True, out=tmp_path)
+    paths = hpjax_studies.run("compression", quick=True, out=tmp_path)
     assert [p.name for p in paths] == ["compression.csv", "compression.png"]
     assert all(p.is_file() and p.stat().st_size > 0 for p in paths)
     rows = _rows(paths[0])
@@ -91,7 +77,6 @@ def test_compression_study_quick(tmp_path, capsys):
     assert "fibre transverse stiffness" in out and "contact at sample" in out
 
 
-@pytest.mark.skipif(not hasattr(hpjax, "detect"), reason="hpjax.detect not available yet")
 def test_compression_rendered_end_to_end():
     """Two codes rendered per frame, measured by hpjax.detect, turned into force/displacement."""
     cfg = dataclasses.replace(compression.Config.quick(), rendered_steps=8)
@@ -106,6 +91,6 @@ def test_compression_rendered_end_to_end():
 
 @pytest.mark.slow
 def test_studies_full(tmp_path):
-    for mod in (calibration, compression):
-        paths = mod.main(quick=False, out=tmp_path)
+    for name in ("calibration", "compression"):
+        paths = hpjax_studies.run(name, out=tmp_path)
         assert all(p.is_file() for p in paths)
