@@ -34,19 +34,20 @@ class StudyInfo(NamedTuple):
 
 
 _STUDIES = (
-    StudyInfo("assembly", "chip assembly by visual servoing, simulated end to end "
-              "(André et al. 2022, §V)", 60.0),
-    StudyInfo("calibration", "CT-joint force-sensor calibration against a reference sensor "
-              "(André et al. 2022, §IV)", 25.0),
-    StudyInfo("compression", "transverse compression of a single fibre with the CT-joint sensor "
-              "(André et al. 2022, §IV)", 25.0),
-    StudyInfo("methods", "finder edges, centroid and phase on a nm square signal "
-              "(André et al. 2022, Fig. 5)", 40.0),
-    StudyInfo("noise", "static noise, linearity and resolution of the phase method "
-              "(André et al. 2022, Table I, Fig. 6)", 60.0),
-    StudyInfo("sizing", "pose error against the number of periods, with the CRLB "
-              "(André et al. 2022, Fig. 4)", 90.0, shards=True),
+    StudyInfo("assembly", "Micro-fluidic chip assembly by visual servoing, simulated end to end "
+              "(André et al., T-ASE 2022)", 60.0),
+    StudyInfo("calibration", "Calibration of the CT-joint force sensor against a reference "
+              "sensor (André et al., T-ASE 2022)", 20.0),
+    StudyInfo("compression", "Transverse compression of a single fibre with the CT-joint sensor "
+              "(André et al., T-ASE 2022)", 16.0),
+    StudyInfo("methods", "Finder edges, centroid and phase on a nm square signal "
+              "(André et al., T-ASE 2022, Fig. 5)", 60.0),
+    StudyInfo("noise", "Static noise, linearity and resolution of the phase method "
+              "(André et al., Table I, Fig. 6)", 80.0),
+    StudyInfo("sizing", "Pose error against the number of periods, with the CRLB "
+              "(André et al., T-ASE 2022, Fig. 4)", 90.0, shards=True),
 )
+"""The registry; each summary is the first line of its module's docstring."""
 
 
 def available() -> dict[str, StudyInfo]:

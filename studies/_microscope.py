@@ -83,6 +83,11 @@ def signal(pose: hpjax.Pose, shape=SHAPE) -> jax.Array:
     return hpjax.render_image(code(), pose, camera(shape, noisy=False))
 
 
+EXPOSE_CHUNK = 4
+"""Frames exposed per compiled call: every count reuses one compiled program (a frame's noise
+depends on its key alone, so the chunking changes no value)."""
+
+
 @jax.jit
 def _expose_many(sig, keys, cam):
     return jax.vmap(lambda k: expose(sig, cam, k))(keys)
@@ -90,7 +95,12 @@ def _expose_many(sig, keys, cam):
 
 def exposures(sig, key, n: int, cam: hpjax.Camera) -> np.ndarray:
     """``n`` independent 12-bit frames (DN) of the noise-free image ``sig``."""
-    return np.asarray(_expose_many(sig, jax.random.split(key, n), cam))
+    keys = jax.random.split(key, n)
+    pad = -n % EXPOSE_CHUNK
+    keys = jnp.concatenate([keys, jnp.repeat(keys[-1:], pad, axis=0)]) if pad else keys
+    out = [np.asarray(_expose_many(sig, keys[i:i + EXPOSE_CHUNK], cam))
+           for i in range(0, n + pad, EXPOSE_CHUNK)]
+    return np.concatenate(out)[:n]
 
 
 def jitter(key, n: int, std_nm=JITTER) -> np.ndarray:
@@ -120,37 +130,41 @@ def phase(frames, rough, chunk: int = 4, size: int = SNAPSHOT) -> np.ndarray:
     """Phase-method poses (px, rad), (n, 3), of ``frames`` (n, rows, cols) from rough poses.
 
     ``rough`` is one :class:`hpjax.Pose` for all frames or a list (one per frame). Each
-    snapshot is ``size`` px around the rough centre; :func:`hpjax.estimate_phase` (defaults) runs on
-    batches of ``chunk`` snapshots. Rows of failed estimates (status ≠ ok) are NaN.
+    snapshot is ``size`` px around the rough centre; :func:`hpjax.estimate_phase` (defaults)
+    runs on batches of ``chunk`` snapshots. Rows of failed estimates (status ≠ ok) are NaN.
     """
     frames = np.asarray(frames)
     n = frames.shape[0]
     roughs = list(rough) if isinstance(rough, (list, tuple)) else [rough] * n
     out = np.full((n, 3), np.nan)
-    period_px = PERIOD / PIXEL_SIZE
     for i0 in range(0, n, chunk):
         idx = list(range(i0, min(i0 + chunk, n)))
-        snaps, offs, rx, ry, rt = [], [], [], [], []
-        for i in idx:
-            r = roughs[i]
-            if not np.all(np.isfinite([r.x, r.y, r.theta])):
-                r = roughs[0]
-            s, ox, oy = _crop(frames[i], float(r.x), float(r.y), size)
-            snaps.append(s)
-            offs.append((ox, oy))
-            rx.append(float(r.x) - ox)
-            ry.append(float(r.y) - oy)
-            rt.append(float(r.theta))
-        m = len(idx)
-        est = hpjax.estimate_phase(np.stack(snaps), hpjax.Pose(np.array(rx), np.array(ry),
-                                                           np.array(rt)),
-                             np.full(m, period_px), n_modules=N_MODULES)
-        ok = np.asarray(est.status) == 0
-        o = np.asarray(offs, float)
-        vals = np.stack([np.asarray(est.pose.x) + o[:, 0], np.asarray(est.pose.y) + o[:, 1],
-                         np.asarray(est.pose.theta)], axis=-1)
-        out[idx] = np.where(ok[:, None], vals, np.nan)
+        out[idx] = _phase_chunk(frames, roughs, idx, chunk, size)
     return out
+
+
+def _phase_chunk(frames, roughs, idx, chunk, size):
+    """Poses (len(idx), 3) of the frames ``idx``: snapshots around their rough poses, padded to
+    ``chunk`` (one compiled estimator for every count; the padding changes no value)."""
+    snaps, offs, rx, ry, rt = [], [], [], [], []
+    for i in idx + [idx[-1]] * (chunk - len(idx)):
+        r = roughs[i]
+        if not np.all(np.isfinite([r.x, r.y, r.theta])):
+            r = roughs[0]
+        s, ox, oy = _crop(frames[i], float(r.x), float(r.y), size)
+        snaps.append(s)
+        offs.append((ox, oy))
+        rx.append(float(r.x) - ox)
+        ry.append(float(r.y) - oy)
+        rt.append(float(r.theta))
+    est = hpjax.estimate_phase(np.stack(snaps), hpjax.Pose(np.array(rx), np.array(ry),
+                                                           np.array(rt)),
+                               np.full(chunk, PERIOD / PIXEL_SIZE), n_modules=N_MODULES)
+    ok = np.asarray(est.status) == 0
+    o = np.asarray(offs, float)
+    vals = np.stack([np.asarray(est.pose.x) + o[:, 0], np.asarray(est.pose.y) + o[:, 1],
+                     np.asarray(est.pose.theta)], axis=-1)
+    return np.where(ok[:, None], vals, np.nan)[:len(idx)]
 
 
 def pose_at(dx_nm: float = 0.0, dtheta: float = 0.0, theta0: float = 0.01,

@@ -147,7 +147,8 @@ def write_csv(results: Results, path: str | Path) -> Path:
     vibration), summary (per run and scenario: final true error in e_*, settling time, steady-
     state mean/std/rms of the true error and std of the measured one), ratio (steady-state rms
     once / every), tune (each gradient-descent iterate: γ, objective, slope, settle frame in
-    ``frame``)."""
+    ``frame``). Units in the column names (nm, mrad, µm, s); ``gamma_per_s`` γ (1/s),
+    ``objective`` J (no unit), ``slope`` dJ/d(log γ), ``ratio_*`` no unit."""
     r = results
     path = Path(path)
     tr = r.trace
@@ -220,7 +221,7 @@ def plot(results: Results, path: str | Path) -> Path:
     m = tr.measured[0] * _UNITS
     ax[1, 0].plot(ts, m[-n_ss:, 0], color=colors[1], lw=0.8, label="measured ê_x")
     ax[1, 0].plot(ts, e[-n_ss:, 0], color=colors[0], lw=1, label="true e_x")
-    ax[1, 0].set(xlabel="t (s)", ylabel="nm", title=(
+    ax[1, 0].set(xlabel="t (s)", ylabel="x error (nm)", title=(
         f"run A, every frame: std true {r.every[0].steady_std[0] * 1e3:.1f} nm, measured "
         f"{r.measured_every[0].steady_std[0] * 1e3:.1f} nm"))
     ax[1, 0].legend(fontsize=7)
@@ -228,7 +229,7 @@ def plot(results: Results, path: str | Path) -> Path:
     v = tr.vibration[0]
     ax[1, 1].plot(t, v[:, 0], lw=0.7, label="x")
     ax[1, 1].plot(t, v[:, 1], lw=0.7, label="y")
-    ax[1, 1].set(xlabel="t (s)", ylabel="µm", title=(
+    ax[1, 1].set(xlabel="t (s)", ylabel="vibration (µm)", title=(
         f"common-mode vibration ({r.config.vibration_rms:g} µm rms per axis; plus drift)"))
     ax[1, 1].legend(fontsize=7)
 
@@ -236,7 +237,7 @@ def plot(results: Results, path: str | Path) -> Path:
     ax[1, 2].plot(tu.gains, tu.objectives, "o-", color=colors[2])
     for i, (g, j) in enumerate(zip(tu.gains, tu.objectives, strict=True)):
         ax[1, 2].annotate(str(i), (g, j), fontsize=7, xytext=(3, 3), textcoords="offset points")
-    ax[1, 2].set(xlabel="γ (1/s)", ylabel="objective J (settling + accuracy)",
+    ax[1, 2].set(xlabel="γ (1/s)", ylabel="objective J (settling + accuracy; no unit)",
                  title=f"gradient descent on γ: {tu.gains[0]:.2f} → {tu.gain:.2f} /s")
     return save_figure(fig, path, dpi=100)
 

@@ -173,7 +173,8 @@ COLUMNS = (
 def write_csv(results: Results, path: str | Path) -> Path:
     """Rows: ``kind`` = fit (one per compression), sensor (mean ± std per sensor), all (the
     aggregate over every fit, std in ``k_se_N_per_m``), theory (the CT-joint model), montecarlo
-    (mean error, SE ratio and coverage over ``n`` fits)."""
+    (mean error, SE ratio and coverage over ``n`` fits). Units in the column names (N/m, mN,
+    µm, %); ``se_ratio`` and ``coverage`` (a fraction) have none."""
     r = results
     path = Path(path)
     f, th = r.fits, r.thickness

@@ -165,9 +165,10 @@ def condition(cfg: Config) -> str:
 
 
 def write_csv(results: Results, path: str | Path) -> Path:
-    """Rows: ``frame`` (x of every frame by every method, nm), ``step`` (each step: |Δ mean|,
-    within-step std, their ratio, resolved), ``summary`` (per method: smallest resolved
-    amplitude and pooled within-step std, with the condition)."""
+    """Rows: ``frame`` (x of every frame by every method: ``time_s`` s, ``commanded_nm`` and
+    ``measured_nm`` nm), ``step`` (each step: ``delta_nm`` |Δ mean| and ``within_std_nm`` nm,
+    their ``ratio`` (no unit), ``resolved`` 0/1), ``summary`` (per method: smallest resolved
+    amplitude and pooled within-step std, nm, with the condition)."""
     r, path = results, Path(path)
     rows = []
     for m in METHODS:

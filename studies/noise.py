@@ -1,4 +1,4 @@
-"""Static noise, linearity, resolution of the phase method (André et al. 2022, Table I, Fig. 6).
+"""Static noise, linearity and resolution of the phase method (André et al., Table I, Fig. 6).
 
 Set-up of ``studies/_microscope.py`` (5× objective, 0.69 µm/px, N = 33 code of 40 µm period,
 12-bit, 20 fps); every measurement is :func:`hpjax.estimate_phase` on a 1024 px snapshot placed
@@ -75,7 +75,7 @@ class Config:
         """No pilot (the full run's gain and jitter), 12 static frames, 3 + 3 linearity points
         (noisy and noise-free), two 8-frame levels per axis."""
         return cls(calibrate=False, n_static=12, n_linear=3, n_rotation=3, n_steps=2,
-                   step_frames=8, ideal=False)
+                   step_frames=8)
 
 
 @dataclasses.dataclass
@@ -270,10 +270,13 @@ COLUMNS = ("kind", "name", "axis", "index", "commanded", "measured", "residual",
 
 
 def write_csv(results: Results, path: str | Path) -> Path:
-    """Rows: ``calibration`` (noise model: gain e⁻/DN, electrons, CRLB, pilot efficiency,
-    jitter), ``static`` (per axis std vs published), ``static_frame``, ``linearity`` (per point),
-    ``linearity_error`` (% of range, noisy and ideal, vs published), ``step_frame`` and
-    ``step`` (|Δ|, within-step std, ratios, resolved)."""
+    """Rows: ``calibration`` (noise model, the unit in the ``name``: gain e⁻/DN, electrons, CRLB
+    nm and µrad, pilot efficiency, jitter nm), ``static`` (per axis std vs published),
+    ``static_frame``, ``linearity`` (per point: commanded, measured, residuals),
+    ``linearity_error`` (% of range, noisy and ideal, vs published), ``step_frame`` and ``step``
+    (|Δ| in ``measured``, within-step std in ``value``, ratios, ``resolved`` 0/1). The ``unit``
+    column gives the unit of the row's values: nm (x, y), urad (θ) or % of range; ``ratio`` and
+    ``ratio_se`` have none."""
     r, path = results, Path(path)
     rows = [dict(kind="calibration", name=k, value=v) for k, v in r.calibration.items()]
     for i, (ax, unit) in enumerate((("x", "nm"), ("y", "nm"), ("theta", "urad"))):
@@ -307,6 +310,15 @@ def write_csv(results: Results, path: str | Path) -> Path:
     return write_table(path, COLUMNS, rows, digits=8)
 
 
+def _pretty(unit: str) -> str:
+    return unit.replace("urad", "µrad")
+
+
+def _noise_free(lin: dict) -> str:
+    e = lin["ideal_error_pct"]
+    return f"noise-free {e:.2e} %" if np.isfinite(e) else "noise-free images not measured"
+
+
 def caption(r: Results) -> str:
     c = r.calibration
     return (f"camera: shot noise at {r.gain:.3g} e-/DN ({c['electrons_dot']:.0f} e- at the dots, "
@@ -333,17 +345,17 @@ def plot(results: Results, path: str | Path) -> Path:
         a.plot(lin["commanded"] * scale, lin["residual"], "o-", ms=3, label="noisy")
         a.plot(lin["commanded"] * scale, lin["ideal_residual"], "s--", ms=3, label="noise-free")
         a.set(xlabel="commanded " + ("x (µm)" if axis == "x" else "θ (rad)"),
-              ylabel=f"residual from the line ({lin['unit']})",
-              title=(f"linearity {axis}: {lin['error_pct']:.4f} % of range (noise-free "
-                     f"{lin['ideal_error_pct']:.1e} %; published {PUBLISHED_LINEARITY[k]} %)"))
+              ylabel=f"residual from the line ({_pretty(lin['unit'])})",
+              title=(f"linearity {axis}: {lin['error_pct']:.2g} % of range\n("
+                     f"{_noise_free(lin)}; published {PUBLISHED_LINEARITY[k]} %)"))
         a.legend(fontsize=8)
     for k, (axis, st) in enumerate(r.steps.items()):
         a = ax[k, 2]
         a.plot(st["measured"], ".", ms=3)
         a.step(np.arange(len(st["commanded"])), st["commanded"], "k-", lw=0.8, where="mid")
         worst = min(row["ratio_se"] for row in st["rows"])
-        a.set(xlabel="frame", ylabel=f"{axis} ({st['unit']})", title=(
-            f"{st['amplitude']:g} {st['unit']} steps: "
+        a.set(xlabel="frame", ylabel=f"{axis} ({_pretty(st['unit'])})", title=(
+            f"{st['amplitude']:g} {_pretty(st['unit'])} steps: "
             f"{'resolved' if st['resolved'] else 'NOT resolved'} (worst |Δ|/SE {worst:.1f})"))
     fig.suptitle(caption(r), fontsize=9)
     return save_figure(fig, path)
@@ -361,8 +373,8 @@ def summary_lines(results: Results) -> list[str]:
     out.append(f"static std: {r.static_std[0]:.2f} nm x, {r.static_std[1]:.2f} nm y, "
                f"{r.static_std[2]:.2f} urad (published 1.8 / 2.4 nm, 4.56 urad)")
     for k, (axis, lin) in enumerate(r.linear.items()):
-        out.append(f"linearity {axis}: {lin['error_pct']:.4f} % of range (noise-free "
-                   f"{lin['ideal_error_pct']:.2e} %; published {PUBLISHED_LINEARITY[k]} %)")
+        out.append(f"linearity {axis}: {lin['error_pct']:.2g} % of range ("
+                   f"{_noise_free(lin)}; published {PUBLISHED_LINEARITY[k]} %)")
     for axis, st in r.steps.items():
         worst = min(row["ratio_se"] for row in st["rows"])
         out.append(f"{st['amplitude']:g} {st['unit']} {axis} steps: "

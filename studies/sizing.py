@@ -358,8 +358,9 @@ def table(results: Results) -> list[dict]:
 
 def write_csv(results: Results, path: str | Path) -> Path:
     """One row per count × condition (perfect, noisy, refined): rms error of x, y (px), θ (rad)
-    over the poses, the CRLB (for "perfect": the bound of 12-bit rounding noise alone), the
-    ratios, and what the noise is."""
+    over the poses, the CRLB (same units; for "perfect": the bound of 12-bit rounding noise
+    alone), the ratios (no unit), the largest |error| in x, y (px), the snapshot side (px), and
+    what the noise is."""
     path = Path(path)
     return write_table(path, COLUMNS, table(results), digits=6)
 

@@ -10,7 +10,9 @@ import dataclasses
 import importlib
 import math
 import pkgutil
+import sys
 import tomllib
+import types
 from pathlib import Path
 
 import numpy as np
@@ -40,6 +42,7 @@ def test_study_contract(name):
         cfg.seed = 3
     for fn in ("run", "write_csv", "plot", "summary_lines", "main"):
         assert callable(getattr(mod, fn))
+    assert mod.__doc__.splitlines()[0] == hpjax_studies.available()[name].summary + "."
 
 
 def _quick(tmp_path_factory, name):
@@ -65,6 +68,24 @@ def test_registry_lists_every_study():
 def test_run_rejects_an_unknown_name():
     with pytest.raises(ValueError, match="available: assembly, calibration"):
         hpjax_studies.run("no_such_study")
+
+
+def test_run_passes_devices_only_to_sharding_studies(monkeypatch, capsys, tmp_path):
+    calls = {}
+
+    def fake(name):
+        def main(quick=False, out=".", **kw):
+            calls[name] = (quick, out, kw)
+            return [Path(out) / f"{name}.csv"]
+        return types.SimpleNamespace(main=main)
+
+    for name in ("noise", "sizing"):
+        monkeypatch.setitem(sys.modules, f"hpjax_studies.{name}", fake(name))
+    assert hpjax_studies.run("noise", quick=True, out=tmp_path, devices=2) == [
+        tmp_path / "noise.csv"]
+    assert calls["noise"] == (True, tmp_path, {}) and "ignored" in capsys.readouterr().out
+    hpjax_studies.run("sizing", out=tmp_path, devices=3)
+    assert calls["sizing"] == (False, tmp_path, {"devices": 3})
 
 
 def test_packaging_lists_every_subpackage():
@@ -144,6 +165,9 @@ def test_noise_quick(noise_quick):
     lin = {r["axis"]: r for r in rows if r["kind"] == "linearity_error" and r["name"] == "noisy"}
     assert _f(lin["x"]["value"]) <= 0.09
     assert _f(lin["theta"]["value"]) <= 0.005
+    ideal = {r["axis"]: _f(r["value"]) for r in rows
+             if r["kind"] == "linearity_error" and r["name"] == "ideal"}
+    assert 0 <= ideal["x"] < 1e-3 and 0 <= ideal["theta"] < 1e-3  # noise-free: the method's own
     steps = [r for r in rows if r["kind"] == "step"]
     assert {r["axis"] for r in steps} == {"x", "theta"}
     assert all(r["resolved"] == "1" for r in steps)
