@@ -23,9 +23,10 @@ __all__ = ["StudyInfo", "available", "run"]
 
 
 class StudyInfo(NamedTuple):
-    """One study: ``name`` (the module), ``summary`` (one line), ``quick_seconds`` (wall time of
-    the ``quick`` run measured on 2 CPU cores, s, compilation included), ``shards`` (whether
-    ``devices`` shards it)."""
+    """One study: ``name`` (the module), ``summary`` (one line), ``quick_seconds`` (s: the
+    measured CPU time, user + system, of a ``quick`` run in a fresh process, compilation
+    included and no persistent compilation cache; an upper estimate of its wall time on 2 idle
+    CPU cores, which JAX keeps busy together), ``shards`` (whether ``devices`` shards it)."""
 
     name: str
     summary: str
@@ -35,15 +36,15 @@ class StudyInfo(NamedTuple):
 
 _STUDIES = (
     StudyInfo("assembly", "Micro-fluidic chip assembly by visual servoing, simulated end to end "
-              "(André et al., T-ASE 2022)", 60.0),
+              "(André et al., T-ASE 2022)", 58.0),
     StudyInfo("calibration", "Calibration of the CT-joint force sensor against a reference "
               "sensor (André et al., T-ASE 2022)", 20.0),
     StudyInfo("compression", "Transverse compression of a single fibre with the CT-joint sensor "
               "(André et al., T-ASE 2022)", 16.0),
     StudyInfo("methods", "Finder edges, centroid and phase on a nm square signal "
-              "(André et al., T-ASE 2022, Fig. 5)", 60.0),
+              "(André et al., T-ASE 2022, Fig. 5)", 58.0),
     StudyInfo("noise", "Static noise, linearity and resolution of the phase method "
-              "(André et al., Table I, Fig. 6)", 80.0),
+              "(André et al., Table I, Fig. 6)", 92.0),
     StudyInfo("sizing", "Pose error against the number of periods, with the CRLB "
               "(André et al., T-ASE 2022, Fig. 4)", 90.0, shards=True),
 )

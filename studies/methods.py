@@ -54,6 +54,7 @@ class Config:
 
     @classmethod
     def quick(cls) -> Config:
+        """Amplitudes 50 and 10 nm, 4 frames per step."""
         return cls(amplitudes_nm=(50.0, 10.0), frames_per_step=4)
 
     @property

@@ -102,6 +102,7 @@ class Config:
 
     @classmethod
     def quick(cls) -> Config:
+        """P = 5 and 17, 24 poses each, the ML refinement on 12 poses of its own."""
         return cls(periods=(5, 17), n_poses=24, n_crlb=2, n_refine=12, refine_periods=(5, 17),
                    batch_size=12)
 
