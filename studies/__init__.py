@@ -46,7 +46,7 @@ _STUDIES = (
     StudyInfo("noise", "Static noise, linearity and resolution of the phase method "
               "(André et al., Table I, Fig. 6)", 92.0),
     StudyInfo("sizing", "Pose error against the number of periods, with the CRLB "
-              "(André et al., T-ASE 2022, Fig. 4)", 90.0, shards=True),
+              "(André et al., T-ASE 2022, Fig. 4)", 76.0, shards=True),
 )
 """The registry; each summary is the first line of its module's docstring."""
 
