@@ -18,7 +18,7 @@ smallest resolved amplitude is the smallest A resolved together with every large
 Noise: the camera noise and stage jitter calibrated on the published static std by
 ``studies/noise.py`` (Table I), i.e. the noise of the real set-up, not an ideal camera.
 
-``python -m studies.methods`` or ``hpjax study methods [--quick] [--out DIR]``.
+``python -m hpjax_studies methods`` or ``hpjax study methods [--quick] [--out DIR]``.
 """
 
 from __future__ import annotations
@@ -29,11 +29,10 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from hpjax._progress import Progress
 from hpjax.estimate import centroid_centre
-from studies._common import run_and_write, write_rows
 
 from . import _microscope as mic
+from ._common import figure, progress_bar, run_and_write, save_figure, write_table
 
 NAME = "methods"
 METHODS = ("finder", "centroid", "phase")
@@ -55,6 +54,7 @@ class Config:
 
     @classmethod
     def quick(cls) -> Config:
+        """Amplitudes 50 and 10 nm, 4 frames per step."""
         return cls(amplitudes_nm=(50.0, 10.0), frames_per_step=4)
 
     @property
@@ -84,8 +84,9 @@ class Results:
     wall_s: float
 
 
-def run(config: Config, progress: bool = True) -> Results:
-    """Render each step once, expose its frames, measure every frame by the three methods."""
+def run(config: Config, progress: bool | None = None) -> Results:
+    """Render each step once, expose its frames, measure every frame by the three methods;
+    ``progress``: a bar of the frames measured (None: on a terminal only)."""
     import time as _time
 
     cfg = config
@@ -100,7 +101,7 @@ def run(config: Config, progress: bool = True) -> Results:
     shake = mic.jitter(k_jit, n, cfg.jitter_nm)  # px
     signals = {}
     xs = {m: np.empty(n) for m in METHODS}
-    with Progress(n, NAME, unit="frames", enabled=progress) as bar:
+    with progress_bar(n, NAME, "frames", progress) as bar:
         for s, level in enumerate(levels):
             if level not in signals:
                 signals[level] = mic.signal(mic.pose_at(level))
@@ -165,9 +166,10 @@ def condition(cfg: Config) -> str:
 
 
 def write_csv(results: Results, path: str | Path) -> Path:
-    """Rows: ``frame`` (x of every frame by every method, nm), ``step`` (each step: |Δ mean|,
-    within-step std, their ratio, resolved), ``summary`` (per method: smallest resolved
-    amplitude and pooled within-step std, with the condition)."""
+    """Rows: ``frame`` (x of every frame by every method: ``time_s`` s, ``commanded_nm`` and
+    ``measured_nm`` nm), ``step`` (each step: ``delta_nm`` |Δ mean| and ``within_std_nm`` nm,
+    their ``ratio`` (no unit), ``resolved`` 0/1), ``summary`` (per method: smallest resolved
+    amplitude and pooled within-step std, nm, with the condition)."""
     r, path = results, Path(path)
     rows = []
     for m in METHODS:
@@ -182,18 +184,13 @@ def write_csv(results: Results, path: str | Path) -> Path:
     for m in METHODS:
         rows.append(dict(kind="summary", method=m, smallest_resolved_nm=r.smallest[m],
                          noise_std_nm=r.noise_std[m], condition=condition(r.config)))
-    return write_rows(path, COLUMNS, rows, digits=6)
+    return write_table(path, COLUMNS, rows, digits=6)
 
 
 def plot(results: Results, path: str | Path) -> Path:
     """Fig. 5: x(t) of the three methods against the commanded signal; step ratio vs amplitude."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     r, path = results, Path(path)
-    fig, ax = plt.subplots(1, 2, figsize=(13, 5), gridspec_kw=dict(width_ratios=[2.2, 1]))
+    fig, ax = figure(1, 2, (13, 5), gridspec_kw=dict(width_ratios=[2.2, 1]))
     span = max(r.config.amplitudes_nm)
     for i, m in enumerate(METHODS):
         off = -1.6 * span * i
@@ -217,10 +214,7 @@ def plot(results: Results, path: str | Path) -> Path:
     text = condition(r.config)
     cut = text.find("; shot")
     fig.suptitle(text[:cut] + "\n" + text[cut + 2:], fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def summary_lines(results: Results) -> list[str]:
@@ -234,14 +228,8 @@ def summary_lines(results: Results) -> list[str]:
     return out
 
 
-def main(quick: bool = False, out: str | Path = ".", devices: int | None = None) -> list[Path]:
-    """Run, write ``methods.csv`` and ``methods.png`` into ``out``; ``devices`` is unused (the
-    frames are measured one snapshot batch at a time)."""
-    cfg = Config.quick() if quick else Config()
-    return run_and_write(NAME, cfg, run, write_csv, plot, summary_lines, out)
-
-
-if __name__ == "__main__":  # pragma: no cover
-    import sys
-
-    main(quick="--quick" in sys.argv)
+def main(quick: bool = False, out: str | Path = ".") -> list[Path]:
+    """Run (``quick``: :meth:`Config.quick`), write ``methods.csv`` and ``methods.png`` into
+    ``out``, print the summary."""
+    return run_and_write(NAME, Config.quick() if quick else Config(), run, write_csv, plot,
+                         summary_lines, out)

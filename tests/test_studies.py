@@ -1,19 +1,25 @@
-"""The measurement-performance studies (issue 6): methods, noise, sizing, design optimisation.
+"""The studies' registry and packaging, and the measurement-performance studies: methods, noise,
+sizing, design optimisation.
 
-Each runs its ``--quick`` form once per module (``main(quick=True)``) and checks measured numbers
-against the thresholds of the issue; the full runs are ``@pytest.mark.slow``.
+Each study runs its quick form once per module and its measured numbers are checked against the
+published values; the full runs are ``@pytest.mark.slow``.
 """
 
 import csv
 import dataclasses
+import importlib
 import math
+import pkgutil
+import sys
+import tomllib
+import types
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from studies import methods, noise, sizing
-
-STUDIES = (methods, noise, sizing)
+import hpjax_studies
+from hpjax_studies import methods, noise, sizing
 
 
 def _rows(path):
@@ -25,22 +31,77 @@ def _f(v):
     return float(v) if v not in ("", None) else math.nan
 
 
-def test_study_contract():
-    for mod in STUDIES:
-        cfg = mod.Config.quick()
-        assert dataclasses.is_dataclass(cfg) and isinstance(cfg, mod.Config)
-        with pytest.raises(dataclasses.FrozenInstanceError):
-            cfg.seed = 3
-        for name in ("run", "write_csv", "plot", "main"):
-            assert callable(getattr(mod, name))
+@pytest.mark.parametrize("name", sorted(hpjax_studies.available()))
+def test_study_contract(name):
+    """Every study: a frozen Config with a quick form, run / write_csv / plot / summary_lines /
+    main."""
+    mod = importlib.import_module(f"hpjax_studies.{name}")
+    cfg = mod.Config.quick()
+    assert dataclasses.is_dataclass(cfg) and isinstance(cfg, mod.Config)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cfg.seed = 3
+    for fn in ("run", "write_csv", "plot", "summary_lines", "main"):
+        assert callable(getattr(mod, fn))
+    assert mod.__doc__.splitlines()[0] == hpjax_studies.available()[name].summary + "."
+
+
+def _quick(tmp_path_factory, name):
+    """The quick study through the registry: its paths and CSV rows."""
+    paths = hpjax_studies.run(name, quick=True, out=tmp_path_factory.mktemp(name))
+    return paths, _rows(paths[0])
+
+
+def test_registry_lists_every_study():
+    """available(): one entry per study module (a module with ``main``), one-line summaries."""
+    pkg = Path(hpjax_studies.__file__).parent
+    modules = {m.name for m in pkgutil.iter_modules([str(pkg)]) if not m.name.startswith("_")
+               and "\ndef main(" in (pkg / f"{m.name}.py").read_text()}
+    studies = hpjax_studies.available()
+    assert set(studies) == modules == {"assembly", "calibration", "compression", "methods",
+                                       "noise", "sizing"}
+    for name, info in studies.items():
+        assert info.name == name and info.summary and "\n" not in info.summary
+        assert 0 < info.quick_seconds <= 600
+    assert [n for n, s in studies.items() if s.shards] == ["sizing"]
+
+
+def test_run_rejects_an_unknown_name():
+    with pytest.raises(ValueError, match="available: assembly, calibration"):
+        hpjax_studies.run("no_such_study")
+
+
+def test_run_passes_devices_only_to_sharding_studies(monkeypatch, capsys, tmp_path):
+    calls = {}
+
+    def fake(name):
+        def main(quick=False, out=".", **kw):
+            calls[name] = (quick, out, kw)
+            return [Path(out) / f"{name}.csv"]
+        return types.SimpleNamespace(main=main)
+
+    for name in ("noise", "sizing"):
+        monkeypatch.setitem(sys.modules, f"hpjax_studies.{name}", fake(name))
+    assert hpjax_studies.run("noise", quick=True, out=tmp_path, devices=2) == [
+        tmp_path / "noise.csv"]
+    assert calls["noise"] == (True, tmp_path, {}) and "ignored" in capsys.readouterr().out
+    hpjax_studies.run("sizing", out=tmp_path, devices=3)
+    assert calls["sizing"] == (False, tmp_path, {"devices": 3})
+
+
+def test_packaging_lists_every_subpackage():
+    """The explicit package list of pyproject.toml (needed to install studies/ as hpjax_studies)
+    names every package of the tree."""
+    root = Path(__file__).parent.parent
+    cfg = tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]
+    tree = {".".join(p.parent.relative_to(root).parts) for p in root.glob("hpjax/**/__init__.py")}
+    assert set(cfg["packages"]) == tree | {"hpjax_studies"}
+    assert cfg["package-dir"] == {"hpjax_studies": "studies"}
 
 
 # -- methods (Fig. 5) ------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def methods_quick(tmp_path_factory):
-    out = tmp_path_factory.mktemp("methods")
-    paths = methods.main(quick=True, out=out)
-    return paths, _rows(paths[0])
+    return _quick(tmp_path_factory, "methods")
 
 
 def test_methods_quick_files(methods_quick):
@@ -89,9 +150,7 @@ def test_methods_full(tmp_path):
 # -- noise (Table I, Fig. 6) -----------------------------------------------------------------
 @pytest.fixture(scope="module")
 def noise_quick(tmp_path_factory):
-    out = tmp_path_factory.mktemp("noise")
-    paths = noise.main(quick=True, out=out)
-    return paths, _rows(paths[0])
+    return _quick(tmp_path_factory, "noise")
 
 
 def test_noise_quick(noise_quick):
@@ -106,6 +165,9 @@ def test_noise_quick(noise_quick):
     lin = {r["axis"]: r for r in rows if r["kind"] == "linearity_error" and r["name"] == "noisy"}
     assert _f(lin["x"]["value"]) <= 0.09
     assert _f(lin["theta"]["value"]) <= 0.005
+    ideal = {r["axis"]: _f(r["value"]) for r in rows
+             if r["kind"] == "linearity_error" and r["name"] == "ideal"}
+    assert 0 <= ideal["x"] < 1e-3 and 0 <= ideal["theta"] < 1e-3  # noise-free: the method's own
     steps = [r for r in rows if r["kind"] == "step"]
     assert {r["axis"] for r in steps} == {"x", "theta"}
     assert all(r["resolved"] == "1" for r in steps)
@@ -135,13 +197,11 @@ def test_dot_patch_layout():
 
 @pytest.fixture(scope="module")
 def sizing_quick(tmp_path_factory):
-    out = tmp_path_factory.mktemp("sizing")
-    paths = sizing.main(quick=True, out=out)
-    return paths, _rows(paths[0])
+    return _quick(tmp_path_factory, "sizing")
 
 
 def test_sizing_quick(sizing_quick):
-    """P = 5 and 17, 24 poses: perfect < 1e-3 px at P = 5 (issue: 0.01), ≤ 1e-4 px / 5e-6 rad at 17;
+    """P = 5 and 17, 24 poses: perfect < 1e-3 px at P = 5 (target 0.01), ≤ 1e-4 px / 5e-6 rad at 17;
     noisy estimator and ML refinement against the CRLB (loose bars: 24 and 12 poses)."""
     paths, rows = sizing_quick
     assert [p.name for p in paths] == ["sizing.csv", "sizing.png"]
@@ -179,7 +239,7 @@ def test_sizing_full(tmp_path):
     for p in (q for q in periods if (q, "refined") in row):
         g = row[p, "refined"]
         assert max(_f(g[f"ratio_{ax}"]) for ax in ("x", "y", "theta")) <= 1.5, p
-    # the issue's targets: the estimator within 1.4× (x, y) and 1.8× (θ) of the bound at every
+    # the targets: the estimator within 1.4× (x, y) and 1.8× (θ) of the bound at every
     # count, the refinement within 1.1× (measured ≤ 1.28 / 1.29 and 0.98–1.05, 400 poses)
     missed = [(p, c, ax, round(_f(row[p, c][f"ratio_{ax}"]), 2)) for (p, c) in row
               if c in ("noisy", "refined") for ax in ("x", "y", "theta")
