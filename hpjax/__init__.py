@@ -11,9 +11,11 @@ import importlib.metadata as _metadata
 from . import estimate as estimate
 from . import io as io
 from . import mask as mask
+from . import plot as plot
 from . import render as render
 from . import sensor as sensor
 from . import servo as servo
+from ._cache import enable_compilation_cache as enable_compilation_cache
 from ._pose import Pose as Pose
 from ._pose import wrap_angle as wrap_angle
 from ._sharding import device_mesh as device_mesh

@@ -67,8 +67,11 @@ def test_no_command_prints_help_and_version(capsys):
 def test_demo_small(capsys, tmp_path):
     code, out, err = _run(capsys, "demo", "--size", "small", "--out", tmp_path, "--seed", 1)
     assert code == 0, err
-    image = read_image(tmp_path / "hpjax_demo.png", bits=12)
+    image = read_image(tmp_path / "hpjax_demo.png")
     assert image.dtype == np.uint16 and image.shape == (256, 320)
+    # it shows in an image viewer: the 12-bit data × 16, 99th percentile above 25 % of 65535
+    assert np.all(image % 16 == 0) and np.percentile(image, 99) > 0.25 * 65535
+    assert "× 16" in out
     assert "wrote" in out and "pose of code 2 in the axes of code 1" in out
     # the table of error / CRLB σ (x, y, θ, pixel size of both codes): noisy but not wild
     lines = out.splitlines()
@@ -191,7 +194,7 @@ def test_study_runs_main_and_devices(capsys, tmp_path, monkeypatch):
 
     for name, fn in (("fake_dev", with_devices), ("fake_plain", without)):
         monkeypatch.setitem(sys.modules, f"studies.{name}", types.SimpleNamespace(main=fn))
-    monkeypatch.setattr(cli, "_studies", lambda: {"fake_dev": "", "fake_plain": ""})
+    monkeypatch.setattr(cli.study, "_studies", lambda: {"fake_dev": "", "fake_plain": ""})
     code, out, _ = _run(capsys, "study", "fake_dev", "--quick", "--devices", 3, "--out", tmp_path)
     assert code == 0 and calls[-1] == (True, tmp_path, 3)
     assert str(tmp_path / "a.csv") in out and "finished in" in out
@@ -221,7 +224,6 @@ USER_ERRORS = [
     ("detect", "{d}/flat.png", "--period", "8", "--bits", "8"),
     ("detect", "{d}/flat.png", "--period", "8", "--bits", "40"),
     ("detect", "{d}/flat.png", "--period", "8", "--format", "xml"),
-    ("detect", "{d}/flat.png", "--period", "8", "--overlay", "{d}/ov.png"),
     ("detect", "{d}/flat.png", "--period", "8", "--overlay", "{d}/ov.jpg"),
     ("detect", "{d}/flat.png", "--period", "8", "--out", "{d}/no/such/folder/x.csv"),
     ("detect", "{d}/", "--period", "8", "--out", "{d}"),

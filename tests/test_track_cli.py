@@ -25,8 +25,8 @@ import pytest
 
 import hpjax
 from hpjax import Camera, HPCode, Pose, cli, render_image
-from hpjax import _track_run as track_run
 from hpjax import track as track_module
+from hpjax.cli import _track_run as track_run
 from hpjax.io import write_image, write_stack
 
 SHAPE = (384, 512)  # rows, cols
@@ -86,7 +86,7 @@ def sources(scene, tmp_path_factory):
 
 
 def _errors(rows, truth):
-    """Max |error| of x, y (px), θ (rad), pixel size, and of rel u, v (period units), rel θ."""
+    """Max |error| of x, y (px), θ (rad), pixel size, and of rel u, v (µm), rel θ."""
     err = {k: 0.0 for k in ("x", "y", "theta", "pixel_size", "rel_u", "rel_v", "rel_theta")}
     for r in rows:
         t = truth[r["frame"], IDS.index(r["id"])]
@@ -118,7 +118,7 @@ def tiff_run(sources, tmp_path_factory):
 
 def test_tiff16_round_trip(scene, tiff_run, capsys):
     """12-bit data in 16-bit TIFFs, noise-free: measured ≤ 3.0e-5 px (target 1e-3 px),
-    7.1e-7 rad, pixel size 7.6e-6; relative pose ≤ 1.7e-3 period units (the pixel-size error ×
+    7.1e-7 rad, pixel size 7.6e-6; relative pose ≤ 1.7e-3 µm (the pixel-size error ×
     the 230 px separation) and 7.2e-7 rad."""
     frames, truth = scene
     out, data, traces = tiff_run
@@ -152,12 +152,12 @@ def test_summary_and_header(sources, tmp_path, capsys):
     assert "frames with problems: none" in text
     table = [line.split() for line in text.splitlines() if line.strip()[:2] in ("1 ", "2 ")]
     assert [t[0] for t in table] == ["1", "2"] and all(t[1] == "5/5" for t in table)
-    assert "track  5/5" in err and "frames/s" in err  # the progress bar's last line
+    assert "track: 100%" in err and "5/5" in err  # the progress bar (tqdm)
 
 
 def test_png8_round_trip(scene, sources, tmp_path, capsys):
     """8-bit PNG (the 12-bit scene / 16, rounded): the quantisation step is 16× coarser.
-    Measured ≤ 5.2e-4 px, 1.7e-5 rad, pixel size 1.9e-5, rel pose 4.0e-3 period units and
+    Measured ≤ 5.2e-4 px, 1.7e-5 rad, pixel size 1.9e-5, rel pose 4.0e-3 µm and
     2.1e-5 rad; the bounds leave a factor 3 (a centring or sign regression is ≥ 1e-2 px)."""
     frames, truth = scene
     out = tmp_path / "png8.csv"
@@ -306,7 +306,8 @@ def test_bad_frames_get_a_status_row(scene, sources, tmp_path, capsys):
     write_image(d / "frame4.tif", frames[4][:200])
     out = tmp_path / "bad.csv"
     code, text, err = _run(capsys, "track", d, "--period", PERIOD, "--bits", 12, "--out", out)
-    assert code == 0, err
+    assert code == 1, err  # some frames failed; the others are measured
+    assert "2 of 6 frame(s) with a problem status" in err
     rows = _rows(out)
     assert [r["frame"] for r in rows] == [0, 0, 1, 1, 2, 2, 3, 4, 5, 5]
     bad = {r["frame"]: r for r in rows if r["status"] != "ok"}
@@ -328,7 +329,7 @@ def test_first_frames_without_code(scene, sources, tmp_path, capsys):
     shutil.copy(sources / "tif16" / "frame1.tif", d / "a1.tif")
     shutil.copy(sources / "tif16" / "frame2.tif", d / "a2.tif")
     out = tmp_path / "late.csv"
-    assert _run(capsys, "track", d, "--period", PERIOD, "--out", out)[0] == 0
+    assert _run(capsys, "track", d, "--period", PERIOD, "--out", out)[0] == 1
     rows = _rows(out)
     assert [(r["frame"], r["status"]) for r in rows] == [
         (0, "no-code"), (1, "ok"), (1, "ok"), (2, "ok"), (2, "ok")]
@@ -362,7 +363,6 @@ TRACK_ERRORS = [
     ("{s}/stack.tif", "--period", "6", "--out", "{d}/p1.csv", "--plot", "{d}/p.jpg"),
     ("{s}/stack.tif", "--period", "6", "--out", "{d}/p2.csv", "--bits", "8"),
     ("{s}/stack.tif", "--period", "6", "--out", "{d}/p3.csv", "--reference", "7"),
-    ("{d}/flat", "--period", "6", "--out", "{d}/p4.csv"),
 ]
 
 
@@ -372,7 +372,7 @@ def test_user_errors_exit_2_with_one_line(capsys, sources, bad_inputs, argv):
                           *(a.format(d=bad_inputs, s=sources) for a in argv))
     assert code == 2, (out, err)
     lines = err.splitlines()
-    lines = [line for line in lines if not line.startswith("track  ")]  # the progress line
+    lines = [line for line in lines if line.strip() and not line.startswith("track:")]
     assert len(lines) == 1, err
     assert lines[0].startswith("hpjax: error: ")
     assert "Traceback" not in err and "Traceback" not in out
@@ -383,8 +383,9 @@ def test_user_error_messages(capsys, sources, bad_inputs, tmp_path):
     _, _, err = _run(capsys, "track", sources / "stack.tif", "--period", 6, "--out",
                      d / "exists.csv")
     assert "exists: add --resume" in err
-    _, _, err = _run(capsys, "track", d / "flat", "--period", 6, "--out", tmp_path / "f.csv")
-    assert "no HP code found in any of the 2 frame(s)" in err
+    code, _, err = _run(capsys, "track", d / "flat", "--period", 6, "--out", tmp_path / "f.csv")
+    assert code == 1 and "no HP code found in any of the 2 frame(s)" in err
+    assert [r["status"] for r in _rows(tmp_path / "f.csv")] == ["no-code", "no-code"]
     _, _, err = _run(capsys, "track", sources / "stack.tif", "--period", 6, "--out",
                      tmp_path / "r.csv", "--reference", 7)
     assert "reference ID 7 is not among the codes found in frame 0" in err and "IDs 1, 2" in err

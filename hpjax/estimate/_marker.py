@@ -19,7 +19,7 @@ class Marker:
     Attributes
     ----------
     id : decoded marker ID (−1 when it could not be read).
-    pose : image pose (px, rad) of the code centre (DESIGN §2).
+    pose : image pose (px, rad) of the code centre.
     pixel_size : measured pixel size (physical units per px), ``period / pixel_period``.
     n_modules : N.
     polarity : "bright" or "dark".
@@ -51,6 +51,25 @@ class Marker:
     def physical_position(self) -> tuple[float, float]:
         """(x, y) of the centre in physical units (pixel position × pixel size)."""
         return float(self.pose.x) * self.pixel_size, float(self.pose.y) * self.pixel_size
+
+    @property
+    def corners(self) -> np.ndarray:
+        """(4, 2) image coordinates (x, y) in px of the code's outer corners, in the order of
+        the corner finder, the right finder, the free corner, the bottom finder (code axes:
+        (u, v) = (∓, ∓)·N·λ/4 mapped by the pose and the pixel size)."""
+        half = self.n_modules * self.period / 4  # physical units
+        uv = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]]) * half
+        c, s = np.cos(float(self.pose.theta)), np.sin(float(self.pose.theta))
+        x = float(self.pose.x) + (c * uv[:, 0] - s * uv[:, 1]) / self.pixel_size
+        y = float(self.pose.y) + (s * uv[:, 0] + c * uv[:, 1]) / self.pixel_size
+        return np.stack([x, y], axis=1)
+
+    @property
+    def outline(self) -> np.ndarray:
+        """(5, 2) closed polygon (x, y) in px along the code's border: :attr:`corners` and
+        the first corner again (for plotting)."""
+        corners = self.corners
+        return np.concatenate([corners, corners[:1]])
 
     def as_dict(self) -> dict:
         """Flat dict for CSV/JSON output."""

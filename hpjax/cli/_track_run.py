@@ -25,28 +25,31 @@ marker that was lost and not found again by re-detection. One bad frame never st
 
 from __future__ import annotations
 
-import csv
 import dataclasses
-import io as _io
 import json
 import math
 import os
 import time
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
-from types import SimpleNamespace
 
 import jax.numpy as jnp
 import numpy as np
 
-from ._pose import Pose
-from ._progress import Progress
-from .estimate import Marker, detect, relative_pose
-from .io import Frame, ImageReadError, count_frames, iter_frames
-from .track import EMPTY, TRACK_OK, TRACK_STATUS_NAMES, Tracker, TrackState
+from hpjax import Marker, Pose, Tracker, TrackState, detect, relative_pose
+from hpjax.io import (
+    Frame,
+    ImageReadError,
+    count_frames,
+    encode_rows,
+    iter_frames,
+    parse_table,
+    table_header,
+)
+from hpjax.track import EMPTY, TRACK_OK, TRACK_STATUS_NAMES
 
 __all__ = ["COLUMNS", "FORMATS", "TrackingRun", "TrackingSummary", "checkpoint_path",
-           "plot_rows", "read_rows", "summarize"]
+           "read_rows", "summarize"]
 
 COLUMNS = ("frame", "file", "id", "x", "y", "theta", "pixel_size", "x_phys", "y_phys", "status",
            "peak_power", "residual_rms", "jump", "detected", "ref_id", "rel_u", "rel_v",
@@ -54,17 +57,18 @@ COLUMNS = ("frame", "file", "id", "x", "y", "theta", "pixel_size", "x_phys", "y_
 """Columns of a tracking results file, in order.
 
 frame (from 0), file (``stack.tif#3`` for a TIFF page), id, x, y (px), theta (rad), pixel_size
-(period units per px), x_phys, y_phys (period units: x · pixel_size), status ("ok" when
+(µm/px: the unit of the period per px), x_phys, y_phys (µm: x · pixel_size), status ("ok" when
 measured), peak_power (fraction of the snapshot's AC spectral energy in the lattice peaks),
 residual_rms (rad, plane-fit residual), jump (px moved since the last good pose), detected (1
-where the full detector seeded the marker in this frame), ref_id and rel_u, rel_v (period units),
-rel_theta (rad): the pose of this code in the axes of the reference code, note (why a frame
-failed). Pose and relative-pose cells are empty when not measured.
+where the full detector seeded the marker in this frame), ref_id and rel_u, rel_v (µm), rel_theta
+(rad): the pose of this code in the axes of the reference code, note (why a frame failed). Pose
+and relative-pose cells are empty when not measured.
 """
 
 FORMATS = ("csv", "jsonl")
 _INT_COLUMNS = ("frame", "id", "detected", "ref_id")
 _STR_COLUMNS = ("file", "status", "note")
+_TYPES = {c: int if c in _INT_COLUMNS else str if c in _STR_COLUMNS else float for c in COLUMNS}
 _CHECKPOINT_VERSION = 1
 # settings that must agree between a run and its resumption
 _SETTINGS = ("period", "n_modules", "polarity", "bits", "format", "snapshot", "sources")
@@ -84,45 +88,12 @@ def _frame_key(name: str) -> str:
 # -- rows ------------------------------------------------------------------------------------
 
 
-def _cell(value) -> str:
-    if value is None:
-        return ""
-    if isinstance(value, float):
-        return repr(value) if math.isfinite(value) else ""
-    return str(value)
-
-
 def _encode(rows: Sequence[dict], fmt: str) -> bytes:
-    if fmt == "csv":
-        buf = _io.StringIO()
-        writer = csv.writer(buf, lineterminator="\n")
-        for r in rows:
-            writer.writerow([_cell(r.get(k)) for k in COLUMNS])
-        return buf.getvalue().encode("utf-8")
-    lines = []
-    for r in rows:
-        obj = {k: (None if isinstance(r.get(k), float) and not math.isfinite(r[k]) else r.get(k))
-               for k in COLUMNS}
-        lines.append(json.dumps(obj, ensure_ascii=False, allow_nan=False) + "\n")
-    return "".join(lines).encode("utf-8")
+    return encode_rows(rows, COLUMNS, fmt, _TYPES)
 
 
 def _header(fmt: str) -> bytes:
-    return (",".join(COLUMNS) + "\n").encode("utf-8") if fmt == "csv" else b""
-
-
-def _parse_csv_row(cells: list[str]) -> dict:
-    row = {}
-    for k, v in zip(COLUMNS, cells, strict=True):
-        if k in _STR_COLUMNS:
-            row[k] = v if v or k != "note" else None
-        elif v == "":
-            row[k] = None
-        elif k in _INT_COLUMNS:
-            row[k] = int(v)
-        else:
-            row[k] = float(v)
-    return row
+    return table_header(COLUMNS, fmt)
 
 
 def _parse_lines(data: bytes, fmt: str) -> list[tuple[int, dict]]:
@@ -130,31 +101,16 @@ def _parse_lines(data: bytes, fmt: str) -> list[tuple[int, dict]]:
 
     ``ValueError`` when the file is not an hpjax tracking file.
     """
-    out = []
-    pos = 0
-    if fmt == "csv":
-        header = _header("csv")
-        if not data.startswith(header):
-            raise ValueError("its first line is not the header of an hpjax track CSV")
-        pos = len(header)
-    while True:
-        end = data.find(b"\n", pos)
-        if end < 0:
-            break
-        line = data[pos:end].decode("utf-8")
-        try:
-            if fmt == "csv":
-                row = _parse_csv_row(next(csv.reader([line])))
-            else:
-                obj = json.loads(line)
-                row = {k: obj.get(k) for k in COLUMNS}
-                if not isinstance(row["frame"], int):
-                    raise ValueError
-        except (ValueError, StopIteration, TypeError) as err:
-            raise ValueError(f"unreadable row at byte {pos}: {line[:60]!r}") from err
-        out.append((end + 1, row))
-        pos = end + 1
-    return out
+    try:
+        rows = parse_table(data, fmt, COLUMNS, _TYPES)[1]
+    except ValueError as err:
+        if fmt == "csv" and "header" in str(err):
+            raise ValueError("its first line is not the header of an hpjax track CSV") from None
+        raise
+    for _, row in rows:
+        if not isinstance(row.get("frame"), int):
+            raise ValueError(f"a row without a frame number: {row}")
+    return rows
 
 
 def read_rows(path: str | os.PathLike, fmt: str | None = None) -> list[dict]:
@@ -169,6 +125,16 @@ def read_rows(path: str | os.PathLike, fmt: str | None = None) -> list[dict]:
         return [row for _, row in _parse_lines(p.read_bytes(), fmt)]
     except ValueError as err:
         raise ValueError(f"cannot read tracking results '{p}': {err}") from None
+
+
+def holds_no_frame(path: str | os.PathLike, fmt: str) -> bool:
+    """True when ``path`` is a tracking file without a single complete row (a run stopped
+    during its first frame): starting again loses nothing."""
+    try:
+        data = Path(path).read_bytes()
+        return not _parse_lines(data, fmt) and (not data or data.startswith(_header(fmt)))
+    except (OSError, ValueError):
+        return False
 
 
 # -- tracker state ---------------------------------------------------------------------------
@@ -304,6 +270,7 @@ class TrackingRun:
         self.notes: list[str] = []
         self.last_frame = -1
         self.rows_written = 0
+        self.rows: list[dict] = []  # every row of the results file, as written
         if resume and self.out.exists():
             self._prepare_resume()
         elif resume:
@@ -354,6 +321,7 @@ class TrackingRun:
             else:
                 self.start, self.truncate_to = last + 1, size
                 self.rows_written = len(rows)
+                self.rows = rows
                 self._check_source(rows)
                 if ck.get("tracker") is not None:
                     self.tracker = _tracker_from_json(ck["tracker"])
@@ -371,6 +339,7 @@ class TrackingRun:
         self.start = last
         self.truncate_to = keep[-1][0] if keep else len(_header(self.fmt))
         self.rows_written = len(keep)
+        self.rows = [r for _, r in keep]
         self._check_source([r for _, r in keep])
         self.notes.append(f"no checkpoint ({self.checkpoint.name}): re-detecting the codes at "
                           f"frame {last}")
@@ -466,7 +435,8 @@ class TrackingRun:
                 row.update(x=s["x"], y=s["y"], theta=s["theta"], pixel_size=ps,
                            x_phys=s["x"] * ps, y_phys=s["y"] * ps)
                 if ref is not None and s is not ref:
-                    rel = relative_pose(_as_marker(ref), _as_marker(s))
+                    period = self.settings["period"]
+                    rel = relative_pose(_as_marker(ref, period), _as_marker(s, period))
                     row.update(ref_id=self.reference, rel_u=float(rel.x), rel_v=float(rel.y),
                                rel_theta=float(rel.theta))
             rows.append(row)
@@ -505,36 +475,50 @@ class TrackingRun:
         tmp.write_text(json.dumps(ck, allow_nan=False), encoding="utf-8")
         os.replace(tmp, self.checkpoint)
 
+    def _open_results(self):
+        """The results file opened for this run, its header written and a checkpoint of it.
+
+        A new run replaces an existing file only once it is known to be writable, and the old
+        checkpoint only after the new header is on disk: a failure leaves both as they were.
+        """
+        if self.resumed:
+            f = open(self.out, "r+b")
+            f.truncate(self.truncate_to)
+            f.seek(self.truncate_to)
+            return f
+        f = open(self.out, "ab")  # fails here, touching nothing, when it cannot be written
+        try:
+            f.truncate(0)
+            f.write(_header(self.fmt))
+            f.flush()
+            self._write_checkpoint(-1, f.tell())
+        except BaseException:
+            f.close()
+            raise
+        return f
+
     def run(self, progress: bool = True,
             on_frame: Callable[[int], None] | None = None) -> RunReport:
         """Track the remaining frames, appending rows; returns a :class:`RunReport`.
 
         Parameters
         ----------
-        progress : show a progress bar with frames/s on stderr (a final line when not a tty).
+        progress : show a progress bar (tqdm) with frames/s on stderr.
         on_frame : called with the frame index after each frame's rows and checkpoint are
             written (a hook for tests and callers; an exception there stops the run, keeping
             every finished frame).
         """
+        from tqdm import tqdm
+
         t0 = time.perf_counter()
         first = self.start
-        if self.resumed:
-            with open(self.out, "r+b") as f:
-                f.truncate(self.truncate_to)
-            mode = "ab"
-        else:
-            self.checkpoint.unlink(missing_ok=True)  # a stale one would mislead --resume
-            mode = "wb"
-        with open(self.out, mode) as f, Progress(self.n_frames - first, "track",
-                                                  unit="frames", enabled=progress) as bar:
-            if not self.resumed:
-                f.write(_header(self.fmt))
-                f.flush()
-                self._write_checkpoint(-1, f.tell())
+        with self._open_results() as f, tqdm(total=self.n_frames - first, desc="track",
+                                             unit="frame", disable=not progress) as bar:
             for frame in self._frames(first):
                 rows = self._measure(frame)
                 f.write(_encode(rows, self.fmt))
                 f.flush()
+                self.rows.extend(rows)
                 self.rows_written += len(rows)
                 self.last_frame = frame.index
                 self._write_checkpoint(frame.index, f.tell())
@@ -550,9 +534,9 @@ class _UserInputError(ValueError):
     """A problem with the user's input found during the run (e.g. an absent reference ID)."""
 
 
-def _as_marker(slot: dict) -> SimpleNamespace:
-    return SimpleNamespace(pose=Pose(slot["x"], slot["y"], slot["theta"]),
-                           pixel_size=slot["pixel_size"])
+def _as_marker(slot: dict, period: float) -> Marker:
+    return Marker(id=slot["id"], pose=Pose(slot["x"], slot["y"], slot["theta"]),
+                  pixel_size=slot["pixel_size"], n_modules=33, polarity="bright", period=period)
 
 
 # -- summary ---------------------------------------------------------------------------------
@@ -601,7 +585,7 @@ class TrackingSummary:
                 f"{f(m.mean, 'y', '13.4f')} {f(m.std, 'x', '11.3e')} {f(m.std, 'y', '11.3e')} "
                 f"{f(m.std, 'theta', '12.3e')} {f(m.std, 'rel_u', '10.3e')} "
                 f"{f(m.std, 'rel_v', '10.3e')} {f(m.std, 'rel_theta', '10.3e')}")
-        lines.append("  (std over the run; rel u, v in period units, θ in rad; "
+        lines.append("  (std over the run; rel u, v in µm (the unit of --period), θ in rad; "
                      f"{sum(m.redetections for m in self.markers)} re-detection(s))")
         if self.problems:
             shown = list(self.problems.items())[:8]
@@ -640,53 +624,3 @@ def summarize(rows: Sequence[dict]) -> TrackingSummary:
         markers.append(MarkerStats(i, len(good), len(mine), mean, std, max(redet, 0)))
     return TrackingSummary(len(frames), len(rows), min(refs) if refs else None, markers,
                            problems)
-
-
-# -- plot ------------------------------------------------------------------------------------
-
-
-def plot_rows(rows: Sequence[dict], path: str | os.PathLike, title: str = "") -> Path:
-    """PNG of x, y (px), θ (rad) of every marker (as the change from its first measured
-    value, given in the legend) and of the relative pose (period units, rad) versus frame;
-    frames with problems are marked by red ticks along the bottom."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(13, 7), dpi=100, layout="constrained")
-    FigureCanvasAgg(fig)
-    axes = fig.subplots(2, 3, sharex=True)
-    ids = sorted({r["id"] for r in rows if r.get("id") is not None})
-    panels = [("x", "Δx (px) from the first frame"), ("y", "Δy (px) from the first frame"),
-              ("theta", "Δθ (rad) from the first frame"), ("rel_u", "rel u (period units)"),
-              ("rel_v", "rel v (period units)"), ("rel_theta", "rel θ (rad)")]
-    bad = sorted({r["frame"] for r in rows if r["status"] != "ok"})
-    for k, (ax, (key, label)) in enumerate(zip(axes.ravel(), panels, strict=True)):
-        for i in ids:
-            pts = [(r["frame"], r[key]) for r in rows
-                   if r.get("id") == i and r["status"] == "ok" and r.get(key) is not None]
-            if not pts:
-                continue
-            f, v = np.array(pts, float).T
-            if k < 3:  # pose panels: motion from the first measured value, given in the legend
-                unit = "rad" if key == "theta" else "px"
-                symbol = {"x": "x", "y": "y", "theta": "θ"}[key]
-                name = f"ID {i} ({symbol}₀ = {v[0]:.4f} {unit})"
-                v = v - v[0]
-            else:
-                ref = next(r["ref_id"] for r in rows if r.get("id") == i and r.get(key) is not None)
-                name = f"ID {i} in the axes of ID {ref}"
-            ax.plot(f, v, ".-", ms=3, lw=0.8, label=name)
-        if bad:
-            ax.plot(bad, np.zeros(len(bad)), "|", color="red", ms=10,
-                    transform=ax.get_xaxis_transform(), label="problem frame")
-        ax.set_ylabel(label)
-        ax.grid(alpha=0.3)
-        ax.ticklabel_format(axis="y", useOffset=False)
-        if ax.get_legend_handles_labels()[0]:
-            ax.legend(fontsize=7, loc="best")
-    for ax in axes[1]:
-        ax.set_xlabel("frame")
-    fig.suptitle(title or "hpjax track", fontsize=11)
-    out = Path(path)
-    fig.savefig(out)
-    return out

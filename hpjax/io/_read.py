@@ -1,65 +1,23 @@
-"""Reading microscope images and writing results.
-
-Images
-------
-PNG, JPEG and BMP are read with Pillow (under scikit-image/imageio), TIFF with tifffile
-(uncompressed, deflate, LZMA; LZW through imagecodecs when installed, else through Pillow's
-libtiff). The format is recognised from the file's first bytes, not its extension.
-
-- The native dtype is kept: uint8, uint16 (12-bit sensors are stored in 16 bits), float32/64.
-- ``gray=True`` (default) turns RGB/RGBA into luminance, ``0.2126 R + 0.7152 G + 0.0722 B``
-  (ITU-R BT.709, on the stored values, alpha dropped), returned as **float64 in the input's DN
-  scale** (an 8-bit RGB image gives gray values in [0, 255]); gray+alpha keeps the gray channel in
-  its native dtype. A converted image is float, so ask :func:`full_scale` with the source's
-  ``bits`` (or dtype) for its full scale.
-- ``bits`` declares how many bits of an integer image hold data (``bits=12``: values ≤ 4095).
-
-Every user error (missing, unreadable or corrupt file, empty folder, values above the declared
-bits) raises :class:`ImageReadError`, a ``ValueError`` with a one-line message naming the file.
-
-Results
--------
-:func:`write_csv` and :func:`write_json` take numpy/JAX scalars and arrays; NaN becomes an empty
-CSV cell or JSON ``null``.
-"""
+"""Reading images: PNG, JPEG, BMP, TIFF (8/12/16-bit, float), folders, globs, multi-page TIFFs."""
 
 from __future__ import annotations
 
 import contextlib
-import csv
 import dataclasses
 import glob
-import json
 import logging
-import math
 import os
-import re
-from collections.abc import Iterable, Iterator, Mapping, Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-__all__ = [
-    "IMAGE_EXTENSIONS",
-    "Frame",
-    "ImageReadError",
-    "count_frames",
-    "full_scale",
-    "iter_frames",
-    "read_image",
-    "read_stack",
-    "write_csv",
-    "write_image",
-    "write_json",
-    "write_stack",
-]
+from skimage.io.collection import alphanumeric_key
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
 """Extensions (case-insensitive) of the image files taken from a folder or a glob pattern."""
 
 _LUMA = np.array([0.2126, 0.7152, 0.0722])  # ITU-R BT.709
-_TIFF_COMPRESSION = {None: None, "none": None, "deflate": "zlib", "zlib": "zlib", "lzw": "lzw"}
 
 
 class ImageReadError(ValueError):
@@ -332,7 +290,8 @@ def read_stack(
 
 
 def _natural_key(text: str) -> list:
-    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", text.lower())]
+    """``frame2`` before ``frame10``, case-insensitive."""
+    return alphanumeric_key(text.lower())
 
 
 def _is_image_name(p: Path) -> bool:
@@ -368,6 +327,15 @@ def _resolve(source) -> list[Path]:
     if not files:
         raise ImageReadError(f"cannot read images '{source}': no image file matches the pattern")
     return files
+
+
+def image_files(source: str | os.PathLike | Sequence[str | os.PathLike]) -> list[Path]:
+    """The files of an image source, in the order :func:`iter_frames` reads them: a file, a
+    folder's image files (natural order), a glob pattern's matches, or a list of paths.
+
+    :class:`ImageReadError` for a missing file, an empty folder or a pattern that matches none.
+    """
+    return _resolve(source)
 
 
 def _page_count(path: Path, errors: str = "raise") -> int:
@@ -463,261 +431,3 @@ def iter_frames(
                 index += n
 
     return frames()
-
-
-# -- writing images -------------------------------------------------------------------------
-
-
-def _output_array(image, bits: int | None, fmt: str) -> np.ndarray:
-    """Convert to the stored dtype: uint8/uint16 (rounded, clipped) or float (TIFF only)."""
-    a = np.asarray(image)
-    if a.ndim == 3 and a.shape[-1] == 1:
-        a = a[..., 0]
-    if a.ndim not in (2, 3) or (a.ndim == 3 and a.shape[-1] not in (2, 3, 4)) or a.size == 0:
-        raise ValueError(f"an image must be H×W or H×W×2/3/4, got shape {a.shape}")
-    if a.dtype == bool:
-        if bits is None:
-            return a.astype(np.uint8) * np.uint8(255)
-        a = a * (2.0 ** min(int(bits), 16) - 1)
-    if bits is None:
-        if a.dtype in (np.uint8, np.uint16) or (fmt == "tiff" and a.dtype.kind == "f"):
-            return a
-        raise ValueError(
-            f"cannot write a {a.dtype} image as {fmt.upper()} without bits= (8 or 16, or 12 for "
-            "12-bit data in 16 bits)"
-        )
-    if isinstance(bits, bool) or not isinstance(bits, (int, np.integer)) or not 1 <= bits <= 16:
-        raise ValueError(f"bits must be an integer from 1 to 16, got {bits!r}")
-    if a.dtype.kind not in "biuf":
-        raise ValueError(f"cannot write a {a.dtype} image")
-    if a.dtype.kind == "f":
-        if np.isnan(a).any():
-            raise ValueError("cannot write an image holding NaN as integers")
-        a = np.rint(a)
-    out = np.uint8 if bits <= 8 else np.uint16
-    return np.clip(a, 0, 2**bits - 1).astype(out)
-
-
-def _compression(compression) -> str | None:
-    key = compression.lower() if isinstance(compression, str) else compression
-    if key not in _TIFF_COMPRESSION:
-        raise ValueError(f"compression must be None, 'deflate' or 'lzw', got {compression!r}")
-    return _TIFF_COMPRESSION[key]
-
-
-def _has_imagecodecs() -> bool:
-    try:
-        import imagecodecs  # noqa: F401
-    except ImportError:
-        return False
-    return True
-
-
-def _write_tiff(path: Path, pages: list[np.ndarray], compression) -> None:
-    codec = _compression(compression)
-    if codec == "lzw" and not _has_imagecodecs():
-        _write_tiff_lzw_pillow(path, pages)
-        return
-    import tifffile
-
-    with tifffile.TiffWriter(path) as tif:
-        for a in pages:
-            photometric = "rgb" if a.ndim == 3 and a.shape[-1] in (3, 4) else "minisblack"
-            extra = ("unassalpha",) if a.ndim == 3 and a.shape[-1] in (2, 4) else None
-            tif.write(
-                a, photometric=photometric, compression=codec, extrasamples=extra, contiguous=False
-            )
-
-
-def _write_tiff_lzw_pillow(path: Path, pages: list[np.ndarray]) -> None:
-    """LZW without imagecodecs: Pillow's libtiff (uint8 gray/RGB/RGBA, uint16 or float32 gray)."""
-    from PIL import Image, features
-
-    if not features.check("libtiff"):
-        raise ValueError("LZW TIFF writing needs imagecodecs (pip install imagecodecs)")
-    ims = []
-    for a in pages:
-        gray = a.ndim == 2 and a.dtype in (np.uint8, np.uint16, np.float32)
-        colour = a.ndim == 3 and a.shape[-1] in (3, 4) and a.dtype == np.uint8
-        if not (gray or colour):
-            raise ValueError(
-                f"LZW TIFF of a {a.dtype} {'×'.join(map(str, a.shape))} image needs imagecodecs "
-                "(pip install imagecodecs); use compression='deflate'"
-            )
-        ims.append(Image.fromarray(a))
-    ims[0].save(path, format="TIFF", compression="tiff_lzw", save_all=True, append_images=ims[1:])
-
-
-def write_image(
-    path: str | os.PathLike,
-    image: Any,
-    bits: int | None = None,
-    compression: str | None = None,
-) -> Path:
-    """Write a PNG or TIFF image (format from the extension).
-
-    Parameters
-    ----------
-    path : ``.png``, ``.tif`` or ``.tiff``.
-    image : H×W (or H×W×3/4 RGB(A)) array, numpy or JAX.
-    bits : stored data bits. ``None`` keeps uint8/uint16 (and float, TIFF only; bool becomes
-        uint8 0/255); otherwise values are rounded and clipped to [0, 2**bits − 1] and stored
-        as uint8 (bits ≤ 8) or uint16 (``bits=12``: 12-bit data in 16 bits).
-    compression : TIFF only: ``None``, ``"deflate"`` (zlib, no extra package) or ``"lzw"``
-        (imagecodecs when installed, else Pillow's libtiff for uint8, uint16 and float32 gray
-        and uint8 RGB(A)).
-
-    Returns
-    -------
-    The path written.
-    """
-    p = Path(path)
-    ext = p.suffix.lower()
-    if ext == ".png":
-        if compression is not None:
-            raise ValueError("compression= applies to TIFF files only")
-        a = _output_array(image, bits, "png")
-        if a.dtype == np.uint16 and a.ndim == 3:
-            raise ValueError("16-bit colour PNG is not supported; write a TIFF")
-        from PIL import Image
-
-        Image.fromarray(a).save(p, format="PNG")
-    elif ext in (".tif", ".tiff"):
-        _write_tiff(p, [_output_array(image, bits, "tiff")], compression)
-    else:
-        raise ValueError(f"write_image writes .png, .tif or .tiff files, not '{p.name}'")
-    return p
-
-
-def write_stack(
-    path: str | os.PathLike,
-    images: Any,
-    bits: int | None = None,
-    compression: str | None = None,
-) -> Path:
-    """Write a multi-page TIFF, one page per image (a sequence of images or an N×H×W array).
-
-    ``bits`` and ``compression`` as in :func:`write_image`; the pages must share a dtype.
-    """
-    p = Path(path)
-    if p.suffix.lower() not in (".tif", ".tiff"):
-        raise ValueError(f"write_stack writes .tif or .tiff files, not '{p.name}'")
-    pages = [_output_array(a, bits, "tiff") for a in images]
-    if not pages:
-        raise ValueError("write_stack needs at least one image")
-    if len({a.dtype for a in pages}) > 1:
-        raise ValueError("the pages of a stack must share a dtype (pass bits=)")
-    _write_tiff(p, pages, compression)
-    return p
-
-
-# -- writing results ------------------------------------------------------------------------
-
-
-def _to_python(obj: Any) -> Any:
-    """numpy/JAX scalars and arrays → Python numbers and (nested) lists; NaN/±inf → None."""
-    if obj is None or isinstance(obj, bool):
-        return obj
-    if isinstance(obj, str):
-        return str(obj)
-    if isinstance(obj, float):  # np.float64 included
-        return float(obj) if math.isfinite(obj) else None
-    if isinstance(obj, int):
-        return int(obj)
-    if isinstance(obj, np.generic) or (hasattr(obj, "__array__") and hasattr(obj, "dtype")):
-        a = np.asarray(obj)
-        if a.dtype.kind == "c":
-            raise TypeError(f"cannot write complex values ({a.dtype}); split real and imag")
-        if a.dtype.kind not in "biuf":
-            return _to_python(a.tolist())
-        return _to_python(a.item() if a.ndim == 0 else a.tolist())
-    if isinstance(obj, os.PathLike):
-        return os.fspath(obj)
-    if isinstance(obj, Mapping):
-        return {str(_to_python(k)): _to_python(v) for k, v in obj.items()}
-    if hasattr(obj, "_asdict"):  # NamedTuple
-        return _to_python(obj._asdict())
-    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return {f.name: _to_python(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
-    if isinstance(obj, (list, tuple, set, frozenset)):
-        return [_to_python(v) for v in obj]
-    if isinstance(obj, complex):
-        raise TypeError("cannot write complex values; split real and imag")
-    raise TypeError(f"cannot write a {type(obj).__name__} ({obj!r:.60})")
-
-
-def _csv_cell(value: Any) -> str:
-    v = _to_python(value)
-    if v is None:
-        return ""
-    if isinstance(v, float):
-        return repr(v)
-    if isinstance(v, (list, dict)):
-        return json.dumps(v, allow_nan=False)
-    return str(v)
-
-
-def write_csv(
-    path: str | os.PathLike,
-    rows: Iterable[Mapping[str, Any]],
-    fieldnames: Sequence[str] | None = None,
-    append: bool = False,
-) -> Path:
-    """Write result rows (dicts) to a CSV file with a header line.
-
-    Parameters
-    ----------
-    rows : one mapping per row; missing keys give empty cells. Values may be numpy/JAX scalars
-        (written as Python numbers, floats at full precision) or arrays (JSON lists); NaN, ±inf
-        and None give empty cells.
-    fieldnames : column order; by default the keys in order of first appearance (or, when
-        appending, the existing header).
-    append : add to an existing file (its header must match) instead of overwriting.
-
-    Returns
-    -------
-    The path written.
-    """
-    p = Path(path)
-    rows = list(rows)
-    header = None
-    if append and p.is_file() and p.stat().st_size > 0:
-        with open(p, newline="", encoding="utf-8") as f:
-            header = next(csv.reader(f), None)
-    if fieldnames is not None:
-        fieldnames = [str(k) for k in fieldnames]
-        if header is not None and header != fieldnames:
-            raise ValueError(f"cannot append to '{p}': its columns are {header}, not {fieldnames}")
-    elif header is not None:
-        fieldnames = header
-    else:
-        fieldnames = list(dict.fromkeys(str(k) for r in rows for k in r))
-    known = set(fieldnames)
-    for r in rows:
-        extra = [str(k) for k in r if str(k) not in known]
-        if extra:
-            raise ValueError(f"row keys {extra} are not columns of '{p}' ({fieldnames})")
-    with open(p, "a" if header is not None else "w", newline="", encoding="utf-8") as f:
-        writer = csv.writer(f)
-        if header is None:
-            writer.writerow(fieldnames)
-        for r in rows:
-            cells = {str(k): v for k, v in r.items()}
-            writer.writerow([_csv_cell(cells.get(k)) for k in fieldnames])
-    return p
-
-
-def write_json(path: str | os.PathLike, obj: Any, indent: int | None = 2) -> Path:
-    """Write ``obj`` as strict JSON (UTF-8).
-
-    numpy/JAX scalars and arrays become numbers and nested lists, NaN and ±inf ``null``,
-    NamedTuples and dataclasses (eqx Modules) objects of their fields, paths strings.
-
-    Returns
-    -------
-    The path written.
-    """
-    p = Path(path)
-    text = json.dumps(_to_python(obj), indent=indent, allow_nan=False, ensure_ascii=False)
-    p.write_text(text + "\n", encoding="utf-8")
-    return p
