@@ -9,6 +9,7 @@ import json
 import subprocess
 import sys
 import types
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -254,3 +255,195 @@ def test_user_errors_exit_2_with_one_line(capsys, bad_files, argv):
     assert len(lines) == 1, err
     assert lines[0].startswith("hpjax: error: ")
     assert "Traceback" not in err and "Traceback" not in out
+
+
+# -- data safety and batch policy: the fault cases, one row each --------------------------------
+
+
+def _detect_fixture(scene, tmp_path):
+    """tmp_path/a.png (the scene), tmp_path/frames/ (scene, an empty file, scene), results.csv."""
+    a = tmp_path / "a.png"
+    a.write_bytes(scene.read_bytes())
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    (frames / "f1.png").write_bytes(scene.read_bytes())
+    (frames / "f2.png").write_bytes(b"")
+    (frames / "f3.png").write_bytes(scene.read_bytes())
+    (tmp_path / "results.csv").write_text("old results\n")
+    (tmp_path / "old.png").write_bytes(b"old picture")
+    (tmp_path / "old.svg").write_text("<svg/>")
+    return a
+
+
+# argv (with {t} the test folder), expected exit status, files that must be left unchanged
+REFUSED = [
+    (("detect", "{t}/a.png", "--period", "6", "--out", "{t}/a.png"), ["a.png"]),
+    (("detect", "{t}/a.png", "--period", "6", "--overlay", "{t}/a.png"), ["a.png"]),
+    (("detect", "{t}/a.png", "--period", "6", "--overlay", "{t}/a.png", "--overwrite"),
+     ["a.png"]),
+    (("detect", "{t}/frames", "--period", "6", "--out", "{t}/frames/f3.png", "--overwrite"),
+     ["frames/f3.png"]),
+    (("detect", "{t}/frames/*.png", "--period", "6", "--format", "csv", "--out",
+      "{t}/frames/f1.png"), ["frames/f1.png"]),
+    (("detect", "{t}/a.png", "--period", "6", "--out", "{t}/results.csv"), ["results.csv"]),
+    (("detect", "{t}/a.png", "--period", "6", "--overlay", "{t}/old.png"), ["old.png"]),
+    (("detect", "{t}/a.png", "--period", "6", "--out", "{t}/x.csv", "--overlay", "{t}/x.csv"),
+     []),
+    (("render", "--out", "{t}/old.png", "--shape", "64", "64"), ["old.png"]),
+    (("render", "--out", "{t}/frames/f{{frame}}.png", "--shape", "64", "64", "--frames", "3"),
+     ["frames/f1.png"]),
+    (("export", "--period", "8", "--out", "{t}/old.svg"), ["old.svg"]),
+    (("export", "--period", "8", "--out", "{t}/old.png"), ["old.png"]),
+    (("render", "--out", "{t}/big.png", "--shape", "60000", "60000"), []),
+    (("render", "--out", "{t}/r.png", "--pixel-size", "1e308"), []),
+    (("detect", "{t}/a.png", "--period", "1e308"), []),
+    (("detect", "{t}/a.png", "--period", "inf"), []),
+    (("render", "--out", "{t}/r.png", "--background", "1e300"), []),
+    (("render", "--out", "{t}/r.png", "--frames", "0"), []),
+    (("render", "--out", "{t}/r.png", "--frames", "2", "--step", "1", "0", "0", "--step", "1",
+      "0", "0"), []),
+]
+
+
+@pytest.mark.parametrize("argv, unchanged", REFUSED, ids=lambda a: " ".join(a)[:70]
+                         if isinstance(a, tuple) else None)
+def test_refused_outputs_and_numbers(capsys, scene, tmp_path, argv, unchanged):
+    """Exit 2 with one line and nothing written: an output onto an input (whatever
+    --overwrite says), onto an existing file without --overwrite, twice the same output,
+    absurd numbers (a memory estimate before allocating, ranges instead of 300-digit output)."""
+    _detect_fixture(scene, tmp_path)
+    before = {name: (tmp_path / name).read_bytes() for name in unchanged}
+    listing = sorted(p.name for p in tmp_path.rglob("*"))
+    code, out, err = _run(capsys, *(a.format(t=tmp_path) for a in argv))
+    assert code == 2, (out, err)
+    lines = err.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("hpjax: error: "), err
+    assert len(lines[0]) < 400
+    assert {name: (tmp_path / name).read_bytes() for name in unchanged} == before
+    assert sorted(p.name for p in tmp_path.rglob("*")) == listing  # nothing new either
+
+
+def test_demo_refuses_to_replace_its_image(capsys, tmp_path):
+    (tmp_path / "hpjax_demo.png").write_bytes(b"mine")
+    code, _, err = _run(capsys, "demo", "--size", "small", "--out", tmp_path)
+    assert code == 2 and "--overwrite" in err
+    assert (tmp_path / "hpjax_demo.png").read_bytes() == b"mine"
+
+
+@pytest.mark.parametrize("fmt", ["table", "csv", "json", "jsonl"])
+def test_batch_with_an_unreadable_image(capsys, scene, tmp_path, fmt):
+    """good, empty, good (a folder, a list of files): both good images measured, a status row
+    for the empty one in every format, exit 1 at the end; --overwrite replaces the old table."""
+    from hpjax.io import read_table
+
+    _detect_fixture(scene, tmp_path)
+    frames = tmp_path / "frames"
+    for sources in ([frames], [frames / "f1.png", frames / "f2.png", frames / "f3.png"]):
+        out = tmp_path / f"results.{'txt' if fmt == 'table' else fmt}"
+        code, text, err = _run(capsys, "detect", *sources, "--period", 6.0, "--format", fmt,
+                               "--out", out, "--overwrite")
+        assert code == 1, err
+        assert "unreadable: " in err and "f2.png" in err and "1 of 3 image(s)" in err
+        data = out.read_text()
+        if fmt == "table":
+            lines = data.splitlines()
+            assert sum(" ok " in line for line in lines) == 4
+            assert [line.split()[2] for line in lines if "f2.png" in line] == ["unreadable"]
+            continue
+        rows = json.loads(data) if fmt == "json" else read_table(out, fmt)
+        assert [(Path(r["file"]).name, r["status"]) for r in rows] == [
+            ("f1.png", "ok"), ("f1.png", "ok"), ("f2.png", "unreadable"), ("f3.png", "ok"),
+            ("f3.png", "ok")]
+        bad = rows[2]
+        assert "empty file" in bad["note"] and bad["x"] is None and bad["id"] is None
+        for r in rows[:2] + rows[3:]:
+            # integer columns are integers in every format
+            assert type(r["id"]) is int and type(r["n_modules"]) is int
+            assert type(r["snapshot"]) is int and r["snapshot"] in (128, 160)
+            assert abs(r["x"] - POSES[IDS.index(r["id"])][0]) < 1e-3
+
+
+def test_csv_integer_cells(capsys, scene, tmp_path):
+    out = tmp_path / "p.csv"
+    assert _run(capsys, "detect", scene, "--period", 6.0, "--out", out)[0] == 0
+    with open(out, newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert {r["snapshot"] for r in rows} <= {"128", "160"}
+    assert {r["n_modules"] for r in rows} == {"33"}
+    assert {r["id"] for r in rows} == {str(i) for i in IDS}
+
+
+def test_overlay_of_an_image_without_code(capsys, scene, bad_files, tmp_path):
+    """--overlay with a code-free image among good ones: every overlay is written, the
+    results too, a 'no-code' row, exit 1 (not a usage error)."""
+    ov = tmp_path / "ov.png"
+    code, out, err = _run(capsys, "detect", scene, bad_files / "flat.png", "--period", 6.0,
+                          "--overlay", ov, "--format", "json")
+    assert code == 1, err
+    rows = json.loads(out)
+    assert [r["status"] for r in rows] == ["ok", "ok", "no-code"]
+    assert "no HP code measured with period 6" in rows[2]["note"]
+    drawn = sorted(tmp_path.glob("ov_*.png"))
+    assert len(drawn) == 2
+    # full resolution: one overlay pixel per image pixel
+    assert read_image(drawn[0], gray=False).shape[:2] == (256, 320)
+    assert read_image(drawn[1], gray=False).shape[:2] == (64, 64)
+    code, _, err = _run(capsys, "detect", bad_files / "flat.png", "--period", 6.0,
+                        "--overlay", tmp_path / "one.png")
+    assert code == 1 and (tmp_path / "one.png").exists()
+    assert "Traceback" not in err
+
+
+def test_detect_holds_one_frame_at_a_time(capsys, scene, tmp_path, monkeypatch):
+    """A folder is decoded frame by frame: when a frame is measured, the earlier frames'
+    images are gone (weak references dead)."""
+    import gc
+    import weakref
+
+    import hpjax
+
+    folder = tmp_path / "many"
+    folder.mkdir()
+    for k in range(4):
+        write_image(folder / f"f{k}.png", np.full((40, 50), 100 + k, np.uint16))
+    seen = []
+
+    def fake_detect(image, period, **kwargs):
+        gc.collect()
+        assert all(ref() is None for ref in seen), "an earlier frame is still in memory"
+        seen.append(weakref.ref(image))
+        return []
+
+    monkeypatch.setattr(hpjax, "detect", fake_detect)
+    code, _, _ = _run(capsys, "detect", folder, "--period", 6.0, "--format", "csv")
+    assert code == 1 and len(seen) == 4
+
+
+def test_negative_numbers_and_frames(capsys, tmp_path):
+    """--background -1e6 and --pose … -1e-3 are values, not options; --frames renders a
+    sequence in one process, frame k at pose + k·step with seed + k, equal to single renders."""
+    code, out, err = _run(capsys, "render", "--out", tmp_path / "n.tif", "--shape", 64, 64,
+                          "--pose", 31.5, 31.5, "-1e-3", "--background", "-1e6", "--bits", 0,
+                          "--period", 2, "--format", "json")
+    assert code == 0, err
+    info = json.loads(out)
+    assert info["codes"][0]["theta"] == -1e-3 and info["camera"]["background"] == -1e6
+    image = read_image(tmp_path / "n.tif")
+    assert image.min() == pytest.approx(-1e6)  # the substrate; the dots blurred (1 px modules)
+    assert -1e6 + 1000 < image.max() <= -1e6 + 2000
+    code, out, err = _run(capsys, "render", "--out", tmp_path / "s{frame}.tif", "--shape", 64,
+                          64, "--frames", 3, "--pose", 31.5, 31.5, 0.1, "--step", 0.25, -0.5,
+                          "-1e-2", "--period", 2, "--read-noise", 3, "--seed", 5, "--format",
+                          "json")
+    assert code == 0, err
+    infos = json.loads(out)
+    assert [i["file"] for i in infos] == [str(tmp_path / f"s{k}.tif") for k in range(3)]
+    assert [i["noise"]["seed"] for i in infos] == [5, 6, 7]
+    x, y, th = infos[2]["codes"][0]["x"], infos[2]["codes"][0]["y"], infos[2]["codes"][0]["theta"]
+    assert (x, y, th) == pytest.approx((32.0, 30.5, 0.08), abs=1e-12)
+    code, _, err = _run(capsys, "render", "--out", tmp_path / "single.tif", "--shape", 64, 64,
+                        "--pose", x, y, th, "--period", 2, "--read-noise", 3, "--seed", 7)
+    assert code == 0, err
+    np.testing.assert_array_equal(read_image(tmp_path / "s2.tif"),
+                                  read_image(tmp_path / "single.tif"))
+    assert not np.array_equal(read_image(tmp_path / "s1.tif"), read_image(tmp_path / "s2.tif"))

@@ -17,6 +17,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 from types import SimpleNamespace
 
 import jax.numpy as jnp
@@ -289,6 +290,108 @@ def test_cli_interrupt_exit_130(sources, tmp_path, capsys, monkeypatch):
                            tmp_path / "new.csv", "--resume")
     assert code == 0, err
     assert "nothing to resume" in text and len(_rows(tmp_path / "new.csv")) == 10
+
+
+def test_interrupted_first_frame_does_not_block_a_rerun(sources, tiff_run, tmp_path, capsys,
+                                                        monkeypatch):
+    """Stopped while measuring (compiling) its first frame: the file holds only the header;
+    the same command, without --resume or --overwrite, starts again and writes the reference."""
+    _, reference, _ = tiff_run
+    out = tmp_path / "poses.csv"
+    job = track_run.TrackingRun([str(sources / "tif16")], PERIOD, out, bits=12)
+
+    def stop(frame):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(job, "_measure", stop)
+    with pytest.raises(KeyboardInterrupt):
+        job.run(progress=False)
+    assert out.read_bytes() == (",".join(track_run.COLUMNS) + "\n").encode()
+    code, text, err = _run(capsys, "track", sources / "tif16", "--period", PERIOD, "--bits",
+                           12, "--out", out)
+    assert code == 0, err
+    assert "starting again" in text
+    assert out.read_bytes() == reference
+
+
+def test_full_disk_then_resume(sources, tiff_run, tmp_path, capsys, monkeypatch):
+    """No space left while writing frame 4: exit 2 with one line, frames 0…3 kept; --resume
+    then writes the uninterrupted file byte for byte."""
+    import errno
+
+    _, reference, _ = tiff_run
+    out = tmp_path / "poses.csv"
+    real = track_run._encode
+
+    def full_disk(rows, fmt):
+        if rows and rows[0]["frame"] == 4:
+            raise OSError(errno.ENOSPC, "No space left on device", str(out))
+        return real(rows, fmt)
+
+    monkeypatch.setattr(track_run, "_encode", full_disk)
+    code, _, err = _run(capsys, "track", sources / "tif16", "--period", PERIOD, "--bits", 12,
+                        "--out", out)
+    assert code == 2
+    assert [line for line in err.splitlines() if line.startswith("hpjax")] == [
+        f"hpjax: error: No space left on device: '{out}'"]
+    assert reference.startswith(out.read_bytes()) and out.read_bytes().count(b"\n") == 1 + 8
+    monkeypatch.undo()
+    code, _, err = _run(capsys, "track", sources / "tif16", "--period", PERIOD, "--bits", 12,
+                        "--out", out, "--resume")
+    assert code == 0, err
+    assert out.read_bytes() == reference
+
+
+def test_overwrite_onto_an_unwritable_output_keeps_the_checkpoint(sources, tmp_path, capsys,
+                                                                   monkeypatch):
+    """--overwrite where the results file cannot be opened: exit 2; the old results and the
+    old checkpoint are untouched, so --resume still has nothing to redo."""
+    out = tmp_path / "s.csv"
+    argv = ["track", sources / "stack.tif", "--period", PERIOD, "--out", out]
+    assert _run(capsys, *argv)[0] == 0
+    ck = track_run.checkpoint_path(out)
+    before = out.read_bytes(), ck.read_bytes()
+    real_open = open
+
+    def no_write(path, mode="r", *args, **kwargs):
+        if Path(path) == out and any(c in mode for c in "wa+"):
+            raise PermissionError(13, "Permission denied", str(path))
+        return real_open(path, mode, *args, **kwargs)
+
+    monkeypatch.setattr(track_run, "open", no_write, raising=False)
+    code, _, err = _run(capsys, *argv, "--overwrite")
+    assert code == 2 and f"Permission denied: '{out}'" in err
+    assert (out.read_bytes(), ck.read_bytes()) == before
+    monkeypatch.undo()
+    code, text, err = _run(capsys, *argv, "--resume")
+    assert code == 0 and "nothing to track: all 5 frames" in text
+
+
+SAFETY = [  # outputs onto inputs: refused whatever --overwrite says; the frame is unchanged
+    ("{s}/tif16", "--out", "{s}/tif16/frame3.tif", "--overwrite"),
+    ("{s}/tif16", "--out", "{s}/tif16/frame3.tif", "--resume"),
+    ("{s}/tif16", "--plot", "{s}/tif16/frame2.tif", "--overwrite", "--out", "{t}/p.csv"),
+    ("{s}/tif16/frame*.tif", "--out", "{s}/tif16/frame0.tif", "--overwrite"),
+    ("{s}/stack.tif", "--out", "{s}/stack.tif", "--overwrite"),
+    ("{s}/stack.tif", "--out", "{t}/p.csv", "--plot", "{t}/p.csv"),
+    ("{s}/stack.tif", "--out", "{t}/big.csv", "--period", "1e308"),
+    ("{s}/stack.tif", "--out", "{t}/neg.csv", "--snapshot", "-64"),
+]
+
+
+@pytest.mark.parametrize("argv", SAFETY, ids=lambda a: " ".join(a)[:60])
+def test_outputs_never_replace_inputs(capsys, sources, tmp_path, argv):
+    files = sorted(p for p in sources.rglob("*") if p.is_file())
+    before = [p.read_bytes() for p in files]
+    args = [a.format(s=sources, t=tmp_path) for a in argv]
+    if "--period" not in args:
+        args += ["--period", str(PERIOD)]
+    code, out, err = _run(capsys, "track", *args)
+    assert code == 2, (out, err)
+    lines = [line for line in err.splitlines() if line.strip() and not line.startswith("track:")]
+    assert len(lines) == 1 and lines[0].startswith("hpjax: error: "), err
+    assert [p.read_bytes() for p in files] == before
+    assert not list(tmp_path.iterdir())
 
 
 # -- bad frames and user errors ------------------------------------------------------------

@@ -88,7 +88,10 @@ def _frame_names(sources) -> list[str]:
             names.append(str(source))
             continue
         for f in files:
-            n = count_frames(f, errors="keep")
+            try:
+                n = count_frames(f, errors="keep")
+            except ValueError:  # unreadable: one (bad) frame
+                n = 1
             names.extend([str(f)] if n == 1 else [f"{f}#{k}" for k in range(n)])
     return names
 
@@ -231,9 +234,9 @@ def _text(rows: list[dict], fmt: str) -> str:
 
     if fmt == "table":
         return _table_text(rows)
-    if fmt == "json":
-        return json_text(rows)
     columns = table_columns(rows, LEADING_COLUMNS)
+    if fmt == "json":  # every row with every column, as in CSV and JSON lines
+        return json_text([{k: r.get(k) for k in columns} for r in rows])
     types = dict.fromkeys(INT_COLUMNS, int)
     return (table_header(columns, fmt) + encode_rows(rows, columns, fmt, types)).decode("utf-8")
 
