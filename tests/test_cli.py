@@ -447,3 +447,61 @@ def test_negative_numbers_and_frames(capsys, tmp_path):
     np.testing.assert_array_equal(read_image(tmp_path / "s2.tif"),
                                   read_image(tmp_path / "single.tif"))
     assert not np.array_equal(read_image(tmp_path / "s1.tif"), read_image(tmp_path / "s2.tif"))
+
+
+def test_compilation_cache_folder(tmp_path, monkeypatch):
+    """HPJAX_CACHE_DIR moves or disables the cache; XDG_CACHE_HOME/hpjax by default; a folder
+    the user set for JAX is kept."""
+    import jax
+
+    import hpjax
+    from hpjax._cache import compilation_cache_dir
+
+    monkeypatch.delenv("HPJAX_CACHE_DIR", raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert compilation_cache_dir() == tmp_path / "xdg" / "hpjax"
+    for off in ("off", "0", ""):
+        monkeypatch.setenv("HPJAX_CACHE_DIR", off)
+        assert compilation_cache_dir() is None
+    saved = {k: getattr(jax.config, k) for k in (
+        "jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs",
+        "jax_persistent_cache_min_entry_size_bytes")}
+    try:
+        jax.config.update("jax_compilation_cache_dir", None)
+        assert hpjax.enable_compilation_cache() is None  # disabled: nothing set
+        assert jax.config.jax_compilation_cache_dir is None
+        monkeypatch.setenv("HPJAX_CACHE_DIR", str(tmp_path / "c"))
+        assert hpjax.enable_compilation_cache() == tmp_path / "c"
+        assert (tmp_path / "c").is_dir()
+        assert jax.config.jax_compilation_cache_dir == str(tmp_path / "c")
+        assert jax.config.jax_persistent_cache_min_compile_time_secs == 0.0
+        monkeypatch.setenv("HPJAX_CACHE_DIR", str(tmp_path / "other"))
+        assert hpjax.enable_compilation_cache() == tmp_path / "c"  # already set: kept
+        assert hpjax.enable_compilation_cache(tmp_path / "given") == tmp_path / "given"
+    finally:
+        for k, v in saved.items():
+            jax.config.update(k, v)
+
+
+def test_compile_notice():
+    """One stderr line for a compilation that lasts longer than the delay, none for a quick
+    one."""
+    import io
+    import time
+
+    from hpjax.cli._notice import CompileNotice
+
+    stream = io.StringIO()
+    notice = CompileNotice(delay=0.05, stream=stream)
+    event = "/jax/core/compile/backend_compile_duration"
+    notice._start(event, 0.0, fun_name="jit(quick)")
+    notice._stop(event, 0.01, fun_name="jit(quick)")
+    notice._start(event, 0.0, fun_name="jit(slow)")
+    time.sleep(0.3)
+    notice._stop(event, 0.3, fun_name="jit(slow)")
+    notice._start("/jax/other", 0.0, fun_name="jit(other)")
+    time.sleep(0.2)
+    lines = stream.getvalue().splitlines()
+    assert len(lines) == 1 and notice.shown == 1
+    assert lines[0].startswith("hpjax: compiling jit(slow) (first call for this size")
+    notice.install().remove()  # registers with and leaves jax.monitoring

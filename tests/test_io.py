@@ -310,3 +310,37 @@ def test_write_json(tmp_path):
     assert math.isclose(got["scalar"], 0.25)
     with pytest.raises(TypeError):
         write_json(tmp_path / "bad.json", {"f": object()})
+
+
+@pytest.mark.parametrize("fmt", ["csv", "jsonl"])
+def test_table_round_trip(tmp_path, fmt):
+    """One writer and reader: typed columns, integers as integers, NaN/None empty, a partly
+    written last line ignored, byte offsets for resumable writers."""
+    from hpjax.io import encode_rows, parse_table, read_table, table_header, write_table
+
+    rows = [{"frame": 0, "file": "a.png", "x": np.float64(1.25), "n": np.int32(3),
+             "snapshot": 256.0, "note": None},
+            {"frame": 1, "file": "7", "x": float("nan"), "n": 4, "snapshot": 128.0,
+             "note": "bad, \"quoted\""}]
+    types = {"frame": int, "file": str, "x": float, "n": int, "snapshot": int, "note": str}
+    path = write_table(tmp_path / f"t.{fmt}", rows, types=types)
+    text = path.read_text()
+    assert "256.0" not in text and "256" in text
+    back = read_table(path, types=types)
+    assert back == [{"frame": 0, "file": "a.png", "x": 1.25, "n": 3, "snapshot": 256,
+                     "note": None},
+                    {"frame": 1, "file": "7", "x": None, "n": 4, "snapshot": 128,
+                     "note": "bad, \"quoted\""}]
+    assert all(type(r["snapshot"]) is int and type(r["frame"]) is int for r in back)
+    columns = list(rows[0])
+    data = table_header(columns, fmt) + encode_rows(rows, columns, fmt, types)
+    partial = data + encode_rows(rows[:1], columns, fmt, types)[:-5]
+    names, parsed = parse_table(partial, fmt, columns, types)
+    assert [r for _, r in parsed] == back and parsed[-1][0] == len(data)
+    with pytest.raises(ValueError, match="not columns"):
+        encode_rows([{"zzz": 1}], columns, fmt)
+    if fmt == "csv":
+        with pytest.raises(ValueError, match="header"):
+            parse_table(b"a,b\n1,2\n", "csv", columns)
+        # untyped cells: int, float or string, whichever reads
+        assert read_table(path)[0]["frame"] == 0 and read_table(path)[0]["x"] == 1.25
