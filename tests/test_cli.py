@@ -8,7 +8,6 @@ import csv
 import json
 import subprocess
 import sys
-import types
 from pathlib import Path
 
 import numpy as np
@@ -175,33 +174,39 @@ def test_render_and_export_json(capsys, tmp_path):
 
 
 def test_study_list(capsys):
-    for argv in (["study", "--list"], ["study"]):
+    """The registry's studies with their measured quick run time, in --list and --help."""
+    import hpjax_studies
+
+    studies = hpjax_studies.available()
+    for argv in (["study", "--list"], ["study"], ["study", "--help"]):
         code, out, err = _run(capsys, *argv)
         assert code == 0 and err == ""
-        assert "calibration" in out and "compression" in out
+        for name, info in studies.items():
+            line = next(line for line in out.splitlines() if line.split()[:1] == [name])
+            assert f"{info.quick_seconds:.0f} s" in line and info.summary[:30] in line
 
 
-def test_study_runs_main_and_devices(capsys, tmp_path, monkeypatch):
-    """The study contract: main(quick=, out=) → paths; --devices passed only when accepted."""
+def test_study_runs_through_the_registry(capsys, tmp_path, monkeypatch):
+    """hpjax study NAME → hpjax_studies.run(NAME, quick=, out=, devices=); its paths printed;
+    an existing NAME.csv needs --overwrite."""
+    import hpjax_studies
+
     calls = []
 
-    def with_devices(quick, out, devices=1):
-        calls.append((quick, out, devices))
-        return [out / "a.csv"]
+    def fake_run(name, *, quick=False, out=".", devices=None):
+        calls.append((name, quick, out, devices))
+        return [out / f"{name}.csv", out / f"{name}.png"]
 
-    def without(quick=False, out="."):
-        calls.append((quick, out))
-        return [out / "b.csv", out / "b.png"]
-
-    for name, fn in (("fake_dev", with_devices), ("fake_plain", without)):
-        monkeypatch.setitem(sys.modules, f"studies.{name}", types.SimpleNamespace(main=fn))
-    monkeypatch.setattr(cli.study, "_studies", lambda: {"fake_dev": "", "fake_plain": ""})
-    code, out, _ = _run(capsys, "study", "fake_dev", "--quick", "--devices", 3, "--out", tmp_path)
-    assert code == 0 and calls[-1] == (True, tmp_path, 3)
-    assert str(tmp_path / "a.csv") in out and "finished in" in out
-    code, out, _ = _run(capsys, "study", "fake_plain", "--devices", 2, "--out", tmp_path)
-    assert code == 0 and calls[-1] == (False, tmp_path)
-    assert "ignored" in out and str(tmp_path / "b.png") in out
+    monkeypatch.setattr(hpjax_studies, "run", fake_run)
+    code, out, _ = _run(capsys, "study", "sizing", "--quick", "--devices", 3, "--out", tmp_path)
+    assert code == 0 and calls[-1] == ("sizing", True, tmp_path, 3)
+    assert str(tmp_path / "sizing.png") in out and "finished in" in out
+    code, out, _ = _run(capsys, "study", "noise", "--out", tmp_path / "new")
+    assert code == 0 and calls[-1] == ("noise", False, tmp_path / "new", None)
+    (tmp_path / "noise.csv").write_text("old")
+    code, _, err = _run(capsys, "study", "noise", "--out", tmp_path)
+    assert code == 2 and "--overwrite" in err and len(calls) == 2
+    assert _run(capsys, "study", "noise", "--out", tmp_path, "--overwrite")[0] == 0
 
 
 @pytest.fixture(scope="module")

@@ -1,26 +1,44 @@
-"""``hpjax study``: run one of the studies (reproductions of published results)."""
+"""``hpjax study``: run one of the studies (reproductions of published results), from the
+registry of the ``hpjax_studies`` package."""
 
 from __future__ import annotations
 
-import ast
-import importlib
-import importlib.util
-import inspect
-import pkgutil
 import time
 from pathlib import Path
 
-from ._common import PROG, Formatter, UserError, integer
+from ._common import PROG, Formatter, UserError, add_overwrite_option, check_outputs, integer
+
+
+def _registry():
+    try:
+        import hpjax_studies
+    except ImportError:
+        return None
+    return hpjax_studies
+
+
+def _listing(studies) -> str:
+    if studies is None:
+        return "  (the hpjax_studies package is not installed: pip install the hpjax project)"
+    width = max([len(n) for n in studies] + [8])
+    lines = [f"  {name:{width}}  {info.quick_seconds:>4.0f} s  {info.summary}"
+             + ("  [--devices]" if info.shards else "")
+             for name, info in studies.items()]
+    return "\n".join(lines)
 
 
 def add_parser(sub) -> None:
+    registry = _registry()
+    studies = registry.available() if registry is not None else None
     p = sub.add_parser(
         "study", help="run one of the studies (reproductions of published results)",
         formatter_class=Formatter,
         description=(
-            "Run a study from the studies package: it writes a CSV and a PNG figure into\n"
-            "--out and prints a summary. --quick runs a reduced version. Without NAME, or\n"
-            "with --list, lists the available studies."
+            "Run a study: it writes NAME.csv and NAME.png into --out and prints a summary.\n"
+            "--quick runs its reduced form, in about the time listed (measured on 2 CPU cores,\n"
+            "compilation included). Without NAME, or with --list, lists the studies.\n"
+            "\n"
+            "studies (quick run time):\n" + _listing(studies)
         ),
         epilog="examples:\n  hpjax study --list\n  hpjax study calibration --quick --out results",
     )
@@ -30,64 +48,37 @@ def add_parser(sub) -> None:
     p.add_argument("--out", type=Path, default=Path("."), metavar="DIR",
                    help="folder for the study's files (created if missing)")
     p.add_argument("--devices", type=integer(1), default=None, metavar="N",
-                   help="shard the study over N devices (studies that support it: sizing; "
+                   help="shard the study over N devices (the studies marked [--devices]; "
                         "same numbers as one device); on a CPU, N CPU devices are set up "
                         "(jax_num_cpu_devices)")
+    add_overwrite_option(p)
     p.set_defaults(func=run)
 
 
-def _studies() -> dict[str, str]:
-    """Available studies: name → first line of the module docstring (modules of the
-    ``studies`` package with a top-level ``main``), read without importing them."""
-    spec = importlib.util.find_spec("studies")
-    if spec is None or not spec.submodule_search_locations:
-        raise UserError("the 'studies' package is not installed (pip install the hpjax "
-                        "project, not only the hpjax package)")
-    found = {}
-    for info in pkgutil.iter_modules(spec.submodule_search_locations):
-        if info.name.startswith("_") or info.ispkg:
-            continue
-        sub = importlib.util.find_spec(f"studies.{info.name}")
-        if sub is None or not sub.origin or not sub.origin.endswith(".py"):
-            continue
-        try:
-            tree = ast.parse(Path(sub.origin).read_text(encoding="utf-8"))
-        except (OSError, SyntaxError, UnicodeDecodeError):
-            continue
-        if any(isinstance(n, ast.FunctionDef) and n.name == "main" for n in tree.body):
-            doc = ast.get_docstring(tree) or ""
-            found[info.name] = doc.strip().splitlines()[0] if doc.strip() else ""
-    return dict(sorted(found.items()))
-
-
 def run(args) -> int:
-    studies = _studies()
+    registry = _registry()
+    if registry is None:
+        raise UserError("the 'hpjax_studies' package is not installed (pip install the hpjax "
+                        "project, not only the hpjax package)")
+    studies = registry.available()
     if args.list or args.name is None:
-        print("available studies (hpjax study NAME [--quick] [--out DIR]):")
-        for name, doc in studies.items():
-            print(f"  {name:14} {doc}")
-        if not studies:
-            print("  (none)")
+        print("available studies (hpjax study NAME [--quick] [--out DIR]; quick run time):")
+        print(_listing(studies) if studies else "  (none)")
         return 0
     if args.name not in studies:
         names = ", ".join(studies) or "none"
         raise UserError(f"unknown study '{args.name}' (available: {names}; see "
                         f"'{PROG} study --list')")
-    module = importlib.import_module(f"studies.{args.name}")
-    study_main = module.main
-    kwargs = {"quick": args.quick, "out": args.out}
-    if args.devices is not None:
-        params = inspect.signature(study_main).parameters
-        if "devices" in params or any(p.kind is p.VAR_KEYWORD for p in params.values()):
-            kwargs["devices"] = args.devices
-        else:
-            print(f"note: study '{args.name}' runs on one device; --devices {args.devices} is "
-                  "ignored")
+    if args.out.exists() and not args.out.is_dir():
+        raise UserError(f"--out '{args.out}' is a file; give a folder")
     args.out.mkdir(parents=True, exist_ok=True)
+    check_outputs([("the study's table", args.out / f"{args.name}.csv"),
+                   ("the study's figure", args.out / f"{args.name}.png")], [],
+                  overwrite=args.overwrite)
     print(f"running study '{args.name}'{' (quick)' if args.quick else ''}, writing to "
           f"{args.out}")
     t = time.perf_counter()
-    paths = study_main(**kwargs)
+    paths = registry.run(args.name, quick=args.quick, out=args.out, devices=args.devices)
     elapsed = time.perf_counter() - t
     print(f"study '{args.name}' finished in {elapsed:.1f} s; wrote:")
     for p in paths or []:
