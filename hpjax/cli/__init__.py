@@ -93,6 +93,14 @@ def main(argv: list[str] | None = None) -> int:
     except (UserError, ValueError, OSError) as err:  # ImageReadError is a ValueError
         print(f"{PROG}: error: {one_line(err)}", file=sys.stderr)
         return EXIT_USAGE
+    except MemoryError:
+        print(f"{PROG}: error: out of memory (a smaller image or --shape?)", file=sys.stderr)
+        return EXIT_USAGE
+    except RuntimeError as err:  # XLA's allocation failure; anything else is a bug
+        if "RESOURCE_EXHAUSTED" not in str(err):
+            raise
+        print(f"{PROG}: error: out of device memory: {one_line(err)[:200]}", file=sys.stderr)
+        return EXIT_USAGE
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED

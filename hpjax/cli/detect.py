@@ -212,7 +212,7 @@ def _draw(path: Path, image, markers, title: str, preview: bool) -> list[Path]:
 def _table_text(rows: list[dict]) -> str:
     width = max([len("file")] + [len(str(r["file"])) for r in rows])
     head = (f"{'file':<{width}}  {'id':>4}  {'status':<12} {'x (px)':>13} {'y (px)':>13} "
-            f"{'θ (rad)':>12} {'px size (µm)':>12} {'N':>3}  polarity")
+            f"{'θ (rad)':>12} {'pixel (µm/px)':>14} {'N':>3}  polarity")
     lines = [head]
 
     def cell(r, key, fmt, width=0):
@@ -223,7 +223,7 @@ def _table_text(rows: list[dict]) -> str:
         lines.append(
             f"{str(r['file']):<{width}}  {cell(r, 'id', '>4', 4)}  {r['status']:<12} "
             f"{cell(r, 'x', '13.5f', 13)} {cell(r, 'y', '13.5f', 13)} "
-            f"{cell(r, 'theta', '12.7f', 12)} {cell(r, 'pixel_size', '12.7f', 12)} "
+            f"{cell(r, 'theta', '12.7f', 12)} {cell(r, 'pixel_size', '14.7f', 14)} "
             f"{cell(r, 'n_modules', '>3', 3)}  {r.get('polarity') or '-'}"
             + (f"  ({r['note']})" if r.get("note") and r["status"] != "ok" else ""))
     return "\n".join(lines) + "\n"

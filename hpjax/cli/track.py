@@ -95,7 +95,8 @@ def _check(args, fmt: str) -> bool:
 
 
 def run(args) -> int:
-    from ._track_run import TrackingRun, checkpoint_path, summarize
+    from ._track_run import TrackingRun, checkpoint_path
+    from ._track_summary import summarize
 
     fmt = args.format or ("jsonl" if args.out.suffix.lower() == ".jsonl" else "csv")
     restart = _check(args, fmt)
