@@ -5,7 +5,7 @@ Default tests: 384×512 frames holding two ``HPCode(33, 6.0)`` codes (3 px modul
 in a 160×160 crop, pasted into a flat background: the full-frame image up to PSF tails of the
 crop border), quantised to 12 bits (background 300 DN, contrast 2000 DN, no noise).
 
-The slow test is the acceptance run of issue 7: 200 frames of 2054×2456 px, killed halfway and
+The slow test is the acceptance run: 200 frames of 2054×2456 px, killed halfway and
 resumed.
 """
 
@@ -558,7 +558,7 @@ def _big_sequence(folder):
 
 @pytest.mark.slow
 def test_acceptance_200_frames_kill_and_resume(tmp_path, capsys):
-    """Issue 7: 200 frames of 2054×2456 px, two moving codes → 400 rows, plot, summary; a
+    """200 frames of 2054×2456 px, two moving codes → 400 rows, plot, summary; a
     run killed (SIGKILL) halfway and resumed writes the same final CSV byte for byte."""
     folder = tmp_path / "frames"
     folder.mkdir()
