@@ -8,7 +8,7 @@ import csv
 import json
 import subprocess
 import sys
-import types
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -67,8 +67,11 @@ def test_no_command_prints_help_and_version(capsys):
 def test_demo_small(capsys, tmp_path):
     code, out, err = _run(capsys, "demo", "--size", "small", "--out", tmp_path, "--seed", 1)
     assert code == 0, err
-    image = read_image(tmp_path / "hpjax_demo.png", bits=12)
+    image = read_image(tmp_path / "hpjax_demo.png")
     assert image.dtype == np.uint16 and image.shape == (256, 320)
+    # it shows in an image viewer: the 12-bit data × 16, 99th percentile above 25 % of 65535
+    assert np.all(image % 16 == 0) and np.percentile(image, 99) > 0.25 * 65535
+    assert "× 16" in out
     assert "wrote" in out and "pose of code 2 in the axes of code 1" in out
     # the table of error / CRLB σ (x, y, θ, pixel size of both codes): noisy but not wild
     lines = out.splitlines()
@@ -171,33 +174,39 @@ def test_render_and_export_json(capsys, tmp_path):
 
 
 def test_study_list(capsys):
-    for argv in (["study", "--list"], ["study"]):
+    """The registry's studies with their measured quick run time, in --list and --help."""
+    import hpjax_studies
+
+    studies = hpjax_studies.available()
+    for argv in (["study", "--list"], ["study"], ["study", "--help"]):
         code, out, err = _run(capsys, *argv)
         assert code == 0 and err == ""
-        assert "calibration" in out and "compression" in out
+        for name, info in studies.items():
+            line = next(line for line in out.splitlines() if line.split()[:1] == [name])
+            assert f"{info.quick_seconds:.0f} s" in line and info.summary[:30] in line
 
 
-def test_study_runs_main_and_devices(capsys, tmp_path, monkeypatch):
-    """The study contract: main(quick=, out=) → paths; --devices passed only when accepted."""
+def test_study_runs_through_the_registry(capsys, tmp_path, monkeypatch):
+    """hpjax study NAME → hpjax_studies.run(NAME, quick=, out=, devices=); its paths printed;
+    an existing NAME.csv needs --overwrite."""
+    import hpjax_studies
+
     calls = []
 
-    def with_devices(quick, out, devices=1):
-        calls.append((quick, out, devices))
-        return [out / "a.csv"]
+    def fake_run(name, *, quick=False, out=".", devices=None):
+        calls.append((name, quick, out, devices))
+        return [out / f"{name}.csv", out / f"{name}.png"]
 
-    def without(quick=False, out="."):
-        calls.append((quick, out))
-        return [out / "b.csv", out / "b.png"]
-
-    for name, fn in (("fake_dev", with_devices), ("fake_plain", without)):
-        monkeypatch.setitem(sys.modules, f"hpjax_studies.{name}", types.SimpleNamespace(main=fn))
-    monkeypatch.setattr(cli, "_studies", lambda: {"fake_dev": "", "fake_plain": ""})
-    code, out, _ = _run(capsys, "study", "fake_dev", "--quick", "--devices", 3, "--out", tmp_path)
-    assert code == 0 and calls[-1] == (True, tmp_path, 3)
-    assert str(tmp_path / "a.csv") in out and "finished in" in out
-    code, out, _ = _run(capsys, "study", "fake_plain", "--devices", 2, "--out", tmp_path)
-    assert code == 0 and calls[-1] == (False, tmp_path)
-    assert "ignored" in out and str(tmp_path / "b.png") in out
+    monkeypatch.setattr(hpjax_studies, "run", fake_run)
+    code, out, _ = _run(capsys, "study", "sizing", "--quick", "--devices", 3, "--out", tmp_path)
+    assert code == 0 and calls[-1] == ("sizing", True, tmp_path, 3)
+    assert str(tmp_path / "sizing.png") in out and "finished in" in out
+    code, out, _ = _run(capsys, "study", "noise", "--out", tmp_path / "new")
+    assert code == 0 and calls[-1] == ("noise", False, tmp_path / "new", None)
+    (tmp_path / "noise.csv").write_text("old")
+    code, _, err = _run(capsys, "study", "noise", "--out", tmp_path)
+    assert code == 2 and "--overwrite" in err and len(calls) == 2
+    assert _run(capsys, "study", "noise", "--out", tmp_path, "--overwrite")[0] == 0
 
 
 @pytest.fixture(scope="module")
@@ -221,7 +230,6 @@ USER_ERRORS = [
     ("detect", "{d}/flat.png", "--period", "8", "--bits", "8"),
     ("detect", "{d}/flat.png", "--period", "8", "--bits", "40"),
     ("detect", "{d}/flat.png", "--period", "8", "--format", "xml"),
-    ("detect", "{d}/flat.png", "--period", "8", "--overlay", "{d}/ov.png"),
     ("detect", "{d}/flat.png", "--period", "8", "--overlay", "{d}/ov.jpg"),
     ("detect", "{d}/flat.png", "--period", "8", "--out", "{d}/no/such/folder/x.csv"),
     ("detect", "{d}/", "--period", "8", "--out", "{d}"),
@@ -252,3 +260,253 @@ def test_user_errors_exit_2_with_one_line(capsys, bad_files, argv):
     assert len(lines) == 1, err
     assert lines[0].startswith("hpjax: error: ")
     assert "Traceback" not in err and "Traceback" not in out
+
+
+# -- data safety and batch policy: the fault cases, one row each --------------------------------
+
+
+def _detect_fixture(scene, tmp_path):
+    """tmp_path/a.png (the scene), tmp_path/frames/ (scene, an empty file, scene), results.csv."""
+    a = tmp_path / "a.png"
+    a.write_bytes(scene.read_bytes())
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    (frames / "f1.png").write_bytes(scene.read_bytes())
+    (frames / "f2.png").write_bytes(b"")
+    (frames / "f3.png").write_bytes(scene.read_bytes())
+    (tmp_path / "results.csv").write_text("old results\n")
+    (tmp_path / "old.png").write_bytes(b"old picture")
+    (tmp_path / "old.svg").write_text("<svg/>")
+    return a
+
+
+# argv (with {t} the test folder), expected exit status, files that must be left unchanged
+REFUSED = [
+    (("detect", "{t}/a.png", "--period", "6", "--out", "{t}/a.png"), ["a.png"]),
+    (("detect", "{t}/a.png", "--period", "6", "--overlay", "{t}/a.png"), ["a.png"]),
+    (("detect", "{t}/a.png", "--period", "6", "--overlay", "{t}/a.png", "--overwrite"),
+     ["a.png"]),
+    (("detect", "{t}/frames", "--period", "6", "--out", "{t}/frames/f3.png", "--overwrite"),
+     ["frames/f3.png"]),
+    (("detect", "{t}/frames/*.png", "--period", "6", "--format", "csv", "--out",
+      "{t}/frames/f1.png"), ["frames/f1.png"]),
+    (("detect", "{t}/a.png", "--period", "6", "--out", "{t}/results.csv"), ["results.csv"]),
+    (("detect", "{t}/a.png", "--period", "6", "--overlay", "{t}/old.png"), ["old.png"]),
+    (("detect", "{t}/a.png", "--period", "6", "--out", "{t}/x.csv", "--overlay", "{t}/x.csv"),
+     []),
+    (("render", "--out", "{t}/old.png", "--shape", "64", "64"), ["old.png"]),
+    (("render", "--out", "{t}/frames/f{{frame}}.png", "--shape", "64", "64", "--frames", "3"),
+     ["frames/f1.png"]),
+    (("export", "--period", "8", "--out", "{t}/old.svg"), ["old.svg"]),
+    (("export", "--period", "8", "--out", "{t}/old.png"), ["old.png"]),
+    (("render", "--out", "{t}/big.png", "--shape", "60000", "60000"), []),
+    (("render", "--out", "{t}/r.png", "--pixel-size", "1e308"), []),
+    (("detect", "{t}/a.png", "--period", "1e308"), []),
+    (("detect", "{t}/a.png", "--period", "inf"), []),
+    (("render", "--out", "{t}/r.png", "--background", "1e300"), []),
+    (("render", "--out", "{t}/r.png", "--frames", "0"), []),
+    (("render", "--out", "{t}/r.png", "--frames", "2", "--step", "1", "0", "0", "--step", "1",
+      "0", "0"), []),
+]
+
+
+@pytest.mark.parametrize("argv, unchanged", REFUSED, ids=lambda a: " ".join(a)[:70]
+                         if isinstance(a, tuple) else None)
+def test_refused_outputs_and_numbers(capsys, scene, tmp_path, argv, unchanged):
+    """Exit 2 with one line and nothing written: an output onto an input (whatever
+    --overwrite says), onto an existing file without --overwrite, twice the same output,
+    absurd numbers (a memory estimate before allocating, ranges instead of 300-digit output)."""
+    _detect_fixture(scene, tmp_path)
+    before = {name: (tmp_path / name).read_bytes() for name in unchanged}
+    listing = sorted(p.name for p in tmp_path.rglob("*"))
+    code, out, err = _run(capsys, *(a.format(t=tmp_path) for a in argv))
+    assert code == 2, (out, err)
+    lines = err.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("hpjax: error: "), err
+    assert len(lines[0]) < 400
+    assert {name: (tmp_path / name).read_bytes() for name in unchanged} == before
+    assert sorted(p.name for p in tmp_path.rglob("*")) == listing  # nothing new either
+
+
+def test_demo_refuses_to_replace_its_image(capsys, tmp_path):
+    (tmp_path / "hpjax_demo.png").write_bytes(b"mine")
+    code, _, err = _run(capsys, "demo", "--size", "small", "--out", tmp_path)
+    assert code == 2 and "--overwrite" in err
+    assert (tmp_path / "hpjax_demo.png").read_bytes() == b"mine"
+
+
+@pytest.mark.parametrize("fmt", ["table", "csv", "json", "jsonl"])
+def test_batch_with_an_unreadable_image(capsys, scene, tmp_path, fmt):
+    """good, empty, good (a folder, a list of files): both good images measured, a status row
+    for the empty one in every format, exit 1 at the end; --overwrite replaces the old table."""
+    from hpjax.io import read_table
+
+    _detect_fixture(scene, tmp_path)
+    frames = tmp_path / "frames"
+    for sources in ([frames], [frames / "f1.png", frames / "f2.png", frames / "f3.png"]):
+        out = tmp_path / f"results.{'txt' if fmt == 'table' else fmt}"
+        code, text, err = _run(capsys, "detect", *sources, "--period", 6.0, "--format", fmt,
+                               "--out", out, "--overwrite")
+        assert code == 1, err
+        assert "unreadable: " in err and "f2.png" in err and "1 of 3 image(s)" in err
+        data = out.read_text()
+        if fmt == "table":
+            lines = data.splitlines()
+            assert sum(" ok " in line for line in lines) == 4
+            assert [line.split()[2] for line in lines if "f2.png" in line] == ["unreadable"]
+            continue
+        rows = json.loads(data) if fmt == "json" else read_table(out, fmt)
+        assert [(Path(r["file"]).name, r["status"]) for r in rows] == [
+            ("f1.png", "ok"), ("f1.png", "ok"), ("f2.png", "unreadable"), ("f3.png", "ok"),
+            ("f3.png", "ok")]
+        bad = rows[2]
+        assert "empty file" in bad["note"] and bad["x"] is None and bad["id"] is None
+        for r in rows[:2] + rows[3:]:
+            # integer columns are integers in every format
+            assert type(r["id"]) is int and type(r["n_modules"]) is int
+            assert type(r["snapshot"]) is int and r["snapshot"] in (128, 160)
+            assert abs(r["x"] - POSES[IDS.index(r["id"])][0]) < 1e-3
+
+
+def test_csv_integer_cells(capsys, scene, tmp_path):
+    out = tmp_path / "p.csv"
+    assert _run(capsys, "detect", scene, "--period", 6.0, "--out", out)[0] == 0
+    with open(out, newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert {r["snapshot"] for r in rows} <= {"128", "160"}
+    assert {r["n_modules"] for r in rows} == {"33"}
+    assert {r["id"] for r in rows} == {str(i) for i in IDS}
+
+
+def test_overlay_of_an_image_without_code(capsys, scene, bad_files, tmp_path):
+    """--overlay with a code-free image among good ones: every overlay is written, the
+    results too, a 'no-code' row, exit 1 (not a usage error)."""
+    ov = tmp_path / "ov.png"
+    code, out, err = _run(capsys, "detect", scene, bad_files / "flat.png", "--period", 6.0,
+                          "--overlay", ov, "--format", "json")
+    assert code == 1, err
+    rows = json.loads(out)
+    assert [r["status"] for r in rows] == ["ok", "ok", "no-code"]
+    assert "no HP code measured with period 6" in rows[2]["note"]
+    drawn = sorted(tmp_path.glob("ov_*.png"))
+    assert len(drawn) == 2
+    # full resolution: one overlay pixel per image pixel
+    assert read_image(drawn[0], gray=False).shape[:2] == (256, 320)
+    assert read_image(drawn[1], gray=False).shape[:2] == (64, 64)
+    code, _, err = _run(capsys, "detect", bad_files / "flat.png", "--period", 6.0,
+                        "--overlay", tmp_path / "one.png")
+    assert code == 1 and (tmp_path / "one.png").exists()
+    assert "Traceback" not in err
+
+
+def test_detect_holds_one_frame_at_a_time(capsys, scene, tmp_path, monkeypatch):
+    """A folder is decoded frame by frame: when a frame is measured, the earlier frames'
+    images are gone (weak references dead)."""
+    import gc
+    import weakref
+
+    import hpjax
+
+    folder = tmp_path / "many"
+    folder.mkdir()
+    for k in range(4):
+        write_image(folder / f"f{k}.png", np.full((40, 50), 100 + k, np.uint16))
+    seen = []
+
+    def fake_detect(image, period, **kwargs):
+        gc.collect()
+        assert all(ref() is None for ref in seen), "an earlier frame is still in memory"
+        seen.append(weakref.ref(image))
+        return []
+
+    monkeypatch.setattr(hpjax, "detect", fake_detect)
+    code, _, _ = _run(capsys, "detect", folder, "--period", 6.0, "--format", "csv")
+    assert code == 1 and len(seen) == 4
+
+
+def test_negative_numbers_and_frames(capsys, tmp_path):
+    """--background -1e6 and --pose … -1e-3 are values, not options; --frames renders a
+    sequence in one process, frame k at pose + k·step with seed + k, equal to single renders."""
+    code, out, err = _run(capsys, "render", "--out", tmp_path / "n.tif", "--shape", 64, 64,
+                          "--pose", 31.5, 31.5, "-1e-3", "--background", "-1e6", "--bits", 0,
+                          "--period", 2, "--format", "json")
+    assert code == 0, err
+    info = json.loads(out)
+    assert info["codes"][0]["theta"] == -1e-3 and info["camera"]["background"] == -1e6
+    image = read_image(tmp_path / "n.tif")
+    assert image.min() == pytest.approx(-1e6)  # the substrate; the dots blurred (1 px modules)
+    assert -1e6 + 1000 < image.max() <= -1e6 + 2000
+    code, out, err = _run(capsys, "render", "--out", tmp_path / "s{frame}.tif", "--shape", 64,
+                          64, "--frames", 3, "--pose", 31.5, 31.5, 0.1, "--step", 0.25, -0.5,
+                          "-1e-2", "--period", 2, "--read-noise", 3, "--seed", 5, "--format",
+                          "json")
+    assert code == 0, err
+    infos = json.loads(out)
+    assert [i["file"] for i in infos] == [str(tmp_path / f"s{k}.tif") for k in range(3)]
+    assert [i["noise"]["seed"] for i in infos] == [5, 6, 7]
+    x, y, th = infos[2]["codes"][0]["x"], infos[2]["codes"][0]["y"], infos[2]["codes"][0]["theta"]
+    assert (x, y, th) == pytest.approx((32.0, 30.5, 0.08), abs=1e-12)
+    code, _, err = _run(capsys, "render", "--out", tmp_path / "single.tif", "--shape", 64, 64,
+                        "--pose", x, y, th, "--period", 2, "--read-noise", 3, "--seed", 7)
+    assert code == 0, err
+    np.testing.assert_array_equal(read_image(tmp_path / "s2.tif"),
+                                  read_image(tmp_path / "single.tif"))
+    assert not np.array_equal(read_image(tmp_path / "s1.tif"), read_image(tmp_path / "s2.tif"))
+
+
+def test_compilation_cache_folder(tmp_path, monkeypatch):
+    """HPJAX_CACHE_DIR moves or disables the cache; XDG_CACHE_HOME/hpjax by default; a folder
+    the user set for JAX is kept."""
+    import jax
+
+    import hpjax
+    from hpjax._cache import compilation_cache_dir
+
+    monkeypatch.delenv("HPJAX_CACHE_DIR", raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert compilation_cache_dir() == tmp_path / "xdg" / "hpjax"
+    for off in ("off", "0", ""):
+        monkeypatch.setenv("HPJAX_CACHE_DIR", off)
+        assert compilation_cache_dir() is None
+    saved = {k: getattr(jax.config, k) for k in (
+        "jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs",
+        "jax_persistent_cache_min_entry_size_bytes")}
+    try:
+        jax.config.update("jax_compilation_cache_dir", None)
+        assert hpjax.enable_compilation_cache() is None  # disabled: nothing set
+        assert jax.config.jax_compilation_cache_dir is None
+        monkeypatch.setenv("HPJAX_CACHE_DIR", str(tmp_path / "c"))
+        assert hpjax.enable_compilation_cache() == tmp_path / "c"
+        assert (tmp_path / "c").is_dir()
+        assert jax.config.jax_compilation_cache_dir == str(tmp_path / "c")
+        assert jax.config.jax_persistent_cache_min_compile_time_secs == 0.0
+        monkeypatch.setenv("HPJAX_CACHE_DIR", str(tmp_path / "other"))
+        assert hpjax.enable_compilation_cache() == tmp_path / "c"  # already set: kept
+        assert hpjax.enable_compilation_cache(tmp_path / "given") == tmp_path / "given"
+    finally:
+        for k, v in saved.items():
+            jax.config.update(k, v)
+
+
+def test_compile_notice():
+    """One stderr line for a compilation that lasts longer than the delay, none for a quick
+    one."""
+    import io
+    import time
+
+    from hpjax.cli._notice import CompileNotice
+
+    stream = io.StringIO()
+    notice = CompileNotice(delay=0.05, stream=stream)
+    event = "/jax/core/compile/backend_compile_duration"
+    notice._start(event, 0.0, fun_name="jit(quick)")
+    notice._stop(event, 0.01, fun_name="jit(quick)")
+    notice._start(event, 0.0, fun_name="jit(slow)")
+    time.sleep(0.3)
+    notice._stop(event, 0.3, fun_name="jit(slow)")
+    notice._start("/jax/other", 0.0, fun_name="jit(other)")
+    time.sleep(0.2)
+    lines = stream.getvalue().splitlines()
+    assert len(lines) == 1 and notice.shown == 1
+    assert lines[0].startswith("hpjax: compiling jit(slow) (first call for this size")
+    notice.install().remove()  # registers with and leaves jax.monitoring

@@ -5,7 +5,7 @@ Default tests: 384×512 frames holding two ``HPCode(33, 6.0)`` codes (3 px modul
 in a 160×160 crop, pasted into a flat background: the full-frame image up to PSF tails of the
 crop border), quantised to 12 bits (background 300 DN, contrast 2000 DN, no noise).
 
-The slow test is the acceptance run of issue 7: 200 frames of 2054×2456 px, killed halfway and
+The slow test is the acceptance run: 200 frames of 2054×2456 px, killed halfway and
 resumed.
 """
 
@@ -17,6 +17,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 from types import SimpleNamespace
 
 import jax.numpy as jnp
@@ -25,8 +26,8 @@ import pytest
 
 import hpjax
 from hpjax import Camera, HPCode, Pose, cli, render_image
-from hpjax import _track_run as track_run
 from hpjax import track as track_module
+from hpjax.cli import _track_run as track_run
 from hpjax.io import write_image, write_stack
 
 SHAPE = (384, 512)  # rows, cols
@@ -86,7 +87,7 @@ def sources(scene, tmp_path_factory):
 
 
 def _errors(rows, truth):
-    """Max |error| of x, y (px), θ (rad), pixel size, and of rel u, v (period units), rel θ."""
+    """Max |error| of x, y (px), θ (rad), pixel size, and of rel u, v (µm), rel θ."""
     err = {k: 0.0 for k in ("x", "y", "theta", "pixel_size", "rel_u", "rel_v", "rel_theta")}
     for r in rows:
         t = truth[r["frame"], IDS.index(r["id"])]
@@ -118,7 +119,7 @@ def tiff_run(sources, tmp_path_factory):
 
 def test_tiff16_round_trip(scene, tiff_run, capsys):
     """12-bit data in 16-bit TIFFs, noise-free: measured ≤ 3.0e-5 px (target 1e-3 px),
-    7.1e-7 rad, pixel size 7.6e-6; relative pose ≤ 1.7e-3 period units (the pixel-size error ×
+    7.1e-7 rad, pixel size 7.6e-6; relative pose ≤ 1.7e-3 µm (the pixel-size error ×
     the 230 px separation) and 7.2e-7 rad."""
     frames, truth = scene
     out, data, traces = tiff_run
@@ -152,12 +153,12 @@ def test_summary_and_header(sources, tmp_path, capsys):
     assert "frames with problems: none" in text
     table = [line.split() for line in text.splitlines() if line.strip()[:2] in ("1 ", "2 ")]
     assert [t[0] for t in table] == ["1", "2"] and all(t[1] == "5/5" for t in table)
-    assert "track  5/5" in err and "frames/s" in err  # the progress bar's last line
+    assert "track: 100%" in err and "5/5" in err  # the progress bar (tqdm)
 
 
 def test_png8_round_trip(scene, sources, tmp_path, capsys):
     """8-bit PNG (the 12-bit scene / 16, rounded): the quantisation step is 16× coarser.
-    Measured ≤ 5.2e-4 px, 1.7e-5 rad, pixel size 1.9e-5, rel pose 4.0e-3 period units and
+    Measured ≤ 5.2e-4 px, 1.7e-5 rad, pixel size 1.9e-5, rel pose 4.0e-3 µm and
     2.1e-5 rad; the bounds leave a factor 3 (a centring or sign regression is ≥ 1e-2 px)."""
     frames, truth = scene
     out = tmp_path / "png8.csv"
@@ -291,6 +292,108 @@ def test_cli_interrupt_exit_130(sources, tmp_path, capsys, monkeypatch):
     assert "nothing to resume" in text and len(_rows(tmp_path / "new.csv")) == 10
 
 
+def test_interrupted_first_frame_does_not_block_a_rerun(sources, tiff_run, tmp_path, capsys,
+                                                        monkeypatch):
+    """Stopped while measuring (compiling) its first frame: the file holds only the header;
+    the same command, without --resume or --overwrite, starts again and writes the reference."""
+    _, reference, _ = tiff_run
+    out = tmp_path / "poses.csv"
+    job = track_run.TrackingRun([str(sources / "tif16")], PERIOD, out, bits=12)
+
+    def stop(frame):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(job, "_measure", stop)
+    with pytest.raises(KeyboardInterrupt):
+        job.run(progress=False)
+    assert out.read_bytes() == (",".join(track_run.COLUMNS) + "\n").encode()
+    code, text, err = _run(capsys, "track", sources / "tif16", "--period", PERIOD, "--bits",
+                           12, "--out", out)
+    assert code == 0, err
+    assert "starting again" in text
+    assert out.read_bytes() == reference
+
+
+def test_full_disk_then_resume(sources, tiff_run, tmp_path, capsys, monkeypatch):
+    """No space left while writing frame 4: exit 2 with one line, frames 0…3 kept; --resume
+    then writes the uninterrupted file byte for byte."""
+    import errno
+
+    _, reference, _ = tiff_run
+    out = tmp_path / "poses.csv"
+    real = track_run._encode
+
+    def full_disk(rows, fmt):
+        if rows and rows[0]["frame"] == 4:
+            raise OSError(errno.ENOSPC, "No space left on device", str(out))
+        return real(rows, fmt)
+
+    monkeypatch.setattr(track_run, "_encode", full_disk)
+    code, _, err = _run(capsys, "track", sources / "tif16", "--period", PERIOD, "--bits", 12,
+                        "--out", out)
+    assert code == 2
+    assert [line for line in err.splitlines() if line.startswith("hpjax")] == [
+        f"hpjax: error: No space left on device: '{out}'"]
+    assert reference.startswith(out.read_bytes()) and out.read_bytes().count(b"\n") == 1 + 8
+    monkeypatch.undo()
+    code, _, err = _run(capsys, "track", sources / "tif16", "--period", PERIOD, "--bits", 12,
+                        "--out", out, "--resume")
+    assert code == 0, err
+    assert out.read_bytes() == reference
+
+
+def test_overwrite_onto_an_unwritable_output_keeps_the_checkpoint(sources, tmp_path, capsys,
+                                                                   monkeypatch):
+    """--overwrite where the results file cannot be opened: exit 2; the old results and the
+    old checkpoint are untouched, so --resume still has nothing to redo."""
+    out = tmp_path / "s.csv"
+    argv = ["track", sources / "stack.tif", "--period", PERIOD, "--out", out]
+    assert _run(capsys, *argv)[0] == 0
+    ck = track_run.checkpoint_path(out)
+    before = out.read_bytes(), ck.read_bytes()
+    real_open = open
+
+    def no_write(path, mode="r", *args, **kwargs):
+        if Path(path) == out and any(c in mode for c in "wa+"):
+            raise PermissionError(13, "Permission denied", str(path))
+        return real_open(path, mode, *args, **kwargs)
+
+    monkeypatch.setattr(track_run, "open", no_write, raising=False)
+    code, _, err = _run(capsys, *argv, "--overwrite")
+    assert code == 2 and f"Permission denied: '{out}'" in err
+    assert (out.read_bytes(), ck.read_bytes()) == before
+    monkeypatch.undo()
+    code, text, err = _run(capsys, *argv, "--resume")
+    assert code == 0 and "nothing to track: all 5 frames" in text
+
+
+SAFETY = [  # outputs onto inputs: refused whatever --overwrite says; the frame is unchanged
+    ("{s}/tif16", "--out", "{s}/tif16/frame3.tif", "--overwrite"),
+    ("{s}/tif16", "--out", "{s}/tif16/frame3.tif", "--resume"),
+    ("{s}/tif16", "--plot", "{s}/tif16/frame2.tif", "--overwrite", "--out", "{t}/p.csv"),
+    ("{s}/tif16/frame*.tif", "--out", "{s}/tif16/frame0.tif", "--overwrite"),
+    ("{s}/stack.tif", "--out", "{s}/stack.tif", "--overwrite"),
+    ("{s}/stack.tif", "--out", "{t}/p.csv", "--plot", "{t}/p.csv"),
+    ("{s}/stack.tif", "--out", "{t}/big.csv", "--period", "1e308"),
+    ("{s}/stack.tif", "--out", "{t}/neg.csv", "--snapshot", "-64"),
+]
+
+
+@pytest.mark.parametrize("argv", SAFETY, ids=lambda a: " ".join(a)[:60])
+def test_outputs_never_replace_inputs(capsys, sources, tmp_path, argv):
+    files = sorted(p for p in sources.rglob("*") if p.is_file())
+    before = [p.read_bytes() for p in files]
+    args = [a.format(s=sources, t=tmp_path) for a in argv]
+    if "--period" not in args:
+        args += ["--period", str(PERIOD)]
+    code, out, err = _run(capsys, "track", *args)
+    assert code == 2, (out, err)
+    lines = [line for line in err.splitlines() if line.strip() and not line.startswith("track:")]
+    assert len(lines) == 1 and lines[0].startswith("hpjax: error: "), err
+    assert [p.read_bytes() for p in files] == before
+    assert not list(tmp_path.iterdir())
+
+
 # -- bad frames and user errors ------------------------------------------------------------
 
 
@@ -306,7 +409,8 @@ def test_bad_frames_get_a_status_row(scene, sources, tmp_path, capsys):
     write_image(d / "frame4.tif", frames[4][:200])
     out = tmp_path / "bad.csv"
     code, text, err = _run(capsys, "track", d, "--period", PERIOD, "--bits", 12, "--out", out)
-    assert code == 0, err
+    assert code == 1, err  # some frames failed; the others are measured
+    assert "2 of 6 frame(s) with a problem status" in err
     rows = _rows(out)
     assert [r["frame"] for r in rows] == [0, 0, 1, 1, 2, 2, 3, 4, 5, 5]
     bad = {r["frame"]: r for r in rows if r["status"] != "ok"}
@@ -328,7 +432,7 @@ def test_first_frames_without_code(scene, sources, tmp_path, capsys):
     shutil.copy(sources / "tif16" / "frame1.tif", d / "a1.tif")
     shutil.copy(sources / "tif16" / "frame2.tif", d / "a2.tif")
     out = tmp_path / "late.csv"
-    assert _run(capsys, "track", d, "--period", PERIOD, "--out", out)[0] == 0
+    assert _run(capsys, "track", d, "--period", PERIOD, "--out", out)[0] == 1
     rows = _rows(out)
     assert [(r["frame"], r["status"]) for r in rows] == [
         (0, "no-code"), (1, "ok"), (1, "ok"), (2, "ok"), (2, "ok")]
@@ -362,7 +466,6 @@ TRACK_ERRORS = [
     ("{s}/stack.tif", "--period", "6", "--out", "{d}/p1.csv", "--plot", "{d}/p.jpg"),
     ("{s}/stack.tif", "--period", "6", "--out", "{d}/p2.csv", "--bits", "8"),
     ("{s}/stack.tif", "--period", "6", "--out", "{d}/p3.csv", "--reference", "7"),
-    ("{d}/flat", "--period", "6", "--out", "{d}/p4.csv"),
 ]
 
 
@@ -372,7 +475,7 @@ def test_user_errors_exit_2_with_one_line(capsys, sources, bad_inputs, argv):
                           *(a.format(d=bad_inputs, s=sources) for a in argv))
     assert code == 2, (out, err)
     lines = err.splitlines()
-    lines = [line for line in lines if not line.startswith("track  ")]  # the progress line
+    lines = [line for line in lines if line.strip() and not line.startswith("track:")]
     assert len(lines) == 1, err
     assert lines[0].startswith("hpjax: error: ")
     assert "Traceback" not in err and "Traceback" not in out
@@ -383,8 +486,9 @@ def test_user_error_messages(capsys, sources, bad_inputs, tmp_path):
     _, _, err = _run(capsys, "track", sources / "stack.tif", "--period", 6, "--out",
                      d / "exists.csv")
     assert "exists: add --resume" in err
-    _, _, err = _run(capsys, "track", d / "flat", "--period", 6, "--out", tmp_path / "f.csv")
-    assert "no HP code found in any of the 2 frame(s)" in err
+    code, _, err = _run(capsys, "track", d / "flat", "--period", 6, "--out", tmp_path / "f.csv")
+    assert code == 1 and "no HP code found in any of the 2 frame(s)" in err
+    assert [r["status"] for r in _rows(tmp_path / "f.csv")] == ["no-code", "no-code"]
     _, _, err = _run(capsys, "track", sources / "stack.tif", "--period", 6, "--out",
                      tmp_path / "r.csv", "--reference", 7)
     assert "reference ID 7 is not among the codes found in frame 0" in err and "IDs 1, 2" in err
@@ -454,7 +558,7 @@ def _big_sequence(folder):
 
 @pytest.mark.slow
 def test_acceptance_200_frames_kill_and_resume(tmp_path, capsys):
-    """Issue 7: 200 frames of 2054×2456 px, two moving codes → 400 rows, plot, summary; a
+    """200 frames of 2054×2456 px, two moving codes → 400 rows, plot, summary; a
     run killed (SIGKILL) halfway and resumed writes the same final CSV byte for byte."""
     folder = tmp_path / "frames"
     folder.mkdir()
