@@ -148,8 +148,8 @@ def main(argv=None) -> None:
                              "0: no limit")
     args = parser.parse_args(argv)
     print(f"hpjax {hpjax.__version__}, jax {jax.__version__}, devices {jax.devices()}")
-    print(f"estimate() on a batch of {args.batch} snapshots of HPCode(33, 8.0) (pixel size 1, "
-          "σ 1 px, shot + read noise, 12-bit values); vs one S×S complex FFT")
+    print(f"estimate_phase() on a batch of {args.batch} snapshots of HPCode(33, 8.0) (pixel "
+          "size 1, σ 1 px, shot + read noise, 12-bit values); vs one S×S complex FFT")
     t = time.perf_counter()
     images, truth = render_snapshots()
     print(f"rendered {N_POSES} {RENDER_SIZE}×{RENDER_SIZE} snapshots in "
