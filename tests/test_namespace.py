@@ -28,8 +28,10 @@ def test_no_stray_names():
     listed = set(hpjax.__all__) - {"__version__"}
     assert public - modules == listed - modules, "names exported but not in __all__ (or back)"
     assert set(SUBPACKAGES) <= listed
-    # submodules Python binds on import, and the run-time type checker of the strict test set-up
-    stray = modules - listed - {"layout", "bounds", "jaxtyping"}
+    # submodules Python binds on import (hpjax.layout, hpjax.cli once a test imported it) and
+    # the run-time type checker of the strict test set-up are the only other modules
+    stray = {n for n in modules - listed
+             if not getattr(hpjax, n).__name__.startswith("hpjax.")} - {"jaxtyping"}
     assert not stray, f"unexpected modules in the namespace: {sorted(stray)}"
 
 
