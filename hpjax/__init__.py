@@ -24,9 +24,11 @@ from .bounds import CRLB as CRLB
 from .bounds import crlb as crlb
 from .estimate import EstimatorConfig as EstimatorConfig
 from .estimate import Marker as Marker
+from .estimate import NoiseEstimate as NoiseEstimate
 from .estimate import PhaseEstimate as PhaseEstimate
 from .estimate import RefineResult as RefineResult
 from .estimate import detect as detect
+from .estimate import estimate_noise as estimate_noise
 from .estimate import estimate_phase as estimate_phase
 from .estimate import refine as refine
 from .estimate import refine_batch as refine_batch

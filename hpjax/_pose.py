@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 
@@ -14,7 +16,7 @@ def wrap_angle(theta: ArrayLike) -> Array:
 
 
 class Pose(eqx.Module):
-    """Image pose of an HP code (DESIGN §2).
+    """Image pose of an HP code.
 
     Attributes
     ----------
@@ -23,12 +25,50 @@ class Pose(eqx.Module):
     theta : angle (rad) of the code's +u axis from image +x toward image +y (clockwise on
         screen).
 
-    Fields may be arrays of the same shape: a batch of poses, batch axis first.
+    Fields may be arrays of the same shape: a batch of poses, batch axis first (a scalar
+    field broadcasts against the others). Shapes that do not broadcast raise ``ValueError``.
     """
 
     x: Float[ArrayLike, "*batch"]
     y: Float[ArrayLike, "*batch"]
     theta: Float[ArrayLike, "*batch"]
+
+    def __check_init__(self):
+        shapes = []
+        for name in ("x", "y", "theta"):
+            value = getattr(self, name)
+            shape = getattr(value, "shape", None)
+            if shape is None:
+                try:
+                    shape = np.shape(value)
+                except Exception:  # not array-like (a pytree placeholder): nothing to check
+                    return
+            shapes.append(tuple(shape))
+        try:
+            np.broadcast_shapes(*shapes)
+        except ValueError:
+            raise ValueError(f"Pose fields x, y, theta have shapes {shapes[0]}, {shapes[1]}, "
+                             f"{shapes[2]}, which do not broadcast to one batch") from None
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        """The batch shape: the broadcast shape of the fields (() for one pose)."""
+        return np.broadcast_shapes(*(np.shape(getattr(self, n)) for n in ("x", "y", "theta")))
+
+    def __repr__(self) -> str:
+        fields = (("x", self.x, "px"), ("y", self.y, "px"), ("theta", self.theta, "rad"))
+        if any(isinstance(v, jax.core.Tracer) for _, v, _ in fields):
+            return "Pose(traced)"
+        parts = []
+        for name, value, unit in fields:
+            try:
+                v = np.asarray(value, dtype=np.float64)
+            except (TypeError, ValueError):
+                return f"Pose(x={self.x!r}, y={self.y!r}, theta={self.theta!r})"
+            text = (f"{v.item():.6g}" if v.ndim == 0 else
+                    np.array2string(v, precision=6, threshold=8, separator=", "))
+            parts.append(f"{name}={text} {unit}")
+        return "Pose(" + ", ".join(parts) + ")"
 
     def as_array(self) -> Float[Array, "*batch 3"]:
         """Stack as ``[..., (x, y, theta)]``."""

@@ -13,13 +13,12 @@ and the bound on the std of φ_j is √[(F⁻¹)_jj]. The Jacobian ∂μ/∂φ i
 (``jax.linearize``, as ``jax.jacfwd``) through the renderer, so the bound is that of exactly the
 model hpjax renders and fits.
 
-Besides :mod:`hpjax.render`, this is the module that evaluates the forward model (DESIGN §3);
-:func:`hpjax.refine` renders its model through :func:`noise_free_image` from here.
+The forward model (noise-free image, pixel variance, chunking) is that of
+:mod:`hpjax.render._forward`, which :func:`hpjax.refine` fits as well.
 """
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 
 import equinox as eqx
@@ -31,58 +30,19 @@ from jaxtyping import Array, Float
 from ._pose import Pose
 from .layout import HPCode
 from .render._camera import Camera
-from .render._optics import elements_per_pixel, scene_coverage, window_reach
+from .render._forward import (
+    chunk_size,
+    noise_free_image,
+    pixel_variance,
+    saturation_level,
+    window_reach,
+)
+from .render._render import scene_batch
+from .render._validate import concrete
 
 POSE_NAMES = ("x", "y", "theta")
 NUISANCE = ("background", "contrast", "psf_sigma")
 NOISE_MODELS = ("auto", "read", "shot", "gaussian")
-
-CHUNK_BUDGET = 1 << 22
-"""Elements of the largest intermediate per chunk of pixels, tangents included (bounds memory)."""
-
-
-# ------------------------------------------------------------------------------------------
-# forward model shared with refine
-# ------------------------------------------------------------------------------------------
-def chunk_size(n_pix: int, order: int, codes, reaches, n_tangents: int = 1,
-               batch: int = 1) -> int:
-    """Pixels per chunk of :func:`noise_free_image` so one chunk stays under ``CHUNK_BUDGET``.
-
-    ``n_tangents`` is the number of forward-mode tangents carried along (``jacfwd``);
-    ``batch`` the number of images evaluated at once (``vmap``), which multiplies every
-    intermediate.
-    """
-    per_pixel = elements_per_pixel(codes, reaches, order, n_tangents) * batch
-    n_chunks = max(1, math.ceil(n_pix * per_pixel / CHUNK_BUDGET))
-    return int(max(1, math.ceil(n_pix / n_chunks)))
-
-
-def noise_free_image(codes, poses, shape, *, pixel_size, psf_sigma, background, contrast, sign,
-                     quadrature: int, reaches, chunk: int | None = None, saturation=None):
-    """Noise-free signal (DN) of a scene of codes on a ``shape`` image: the renderer's model.
-
-    ``background + sign·contrast·coverage``, clipped at ``saturation`` (DN, the full well) when
-    given: the image :func:`hpjax.render_image` draws its noise around, before quantisation.
-
-    Parameters
-    ----------
-    codes, poses : sequences of :class:`HPCode` and scalar :class:`Pose` (px, rad).
-    shape : (rows, cols) (px), static.
-    pixel_size : physical units per px. psf_sigma : px. background, contrast : DN.
-    sign : +1 (bright dots) or −1 (dark dots).
-    quadrature : Gauss–Legendre order of the pixel-aperture integral, static.
-    reaches : per code, the PSF's reach in modules (static float) or None (whole grid); see
-        :func:`hpjax.render._optics.window_reach`.
-    """
-    shape = (int(shape[0]), int(shape[1]))
-    if chunk is None:
-        chunk = chunk_size(shape[0] * shape[1], quadrature, codes, reaches)
-    cov = scene_coverage(tuple(codes), list(poses), pixel_size, psf_sigma, shape, quadrature,
-                         tuple(reaches), int(chunk))
-    signal = background + sign * contrast * cov
-    if saturation is not None:
-        signal = jnp.minimum(signal, saturation)
-    return signal
 
 
 def _concrete(x) -> float | None:
@@ -90,6 +50,10 @@ def _concrete(x) -> float | None:
         return float(np.asarray(x))
     except Exception:  # a tracer
         return None
+
+
+_TINY = 1e-300
+"""Smallest noise variance (DN²) the Fisher information is computed with."""
 
 
 def resolve_noise(camera: Camera, noise: str = "auto") -> str:
@@ -107,6 +71,10 @@ def resolve_noise(camera: Camera, noise: str = "auto") -> str:
         else:
             noise = "gaussian" if camera.shot_noise == "gaussian" else "shot"
     read = _concrete(camera.read_noise)
+    if read is not None and 0 < read and read * read < _TINY:
+        raise ValueError(f"read_noise = {read:g} DN is too small: its variance underflows "
+                         "float64 (the bound would be 0); use read_noise ≥ 1e-150 DN or 0 with "
+                         "shot noise")
     if noise == "read":
         if read is not None and read <= 0:
             raise ValueError(
@@ -128,20 +96,6 @@ def resolve_noise(camera: Camera, noise: str = "auto") -> str:
                     "Camera.read_noise or a positive background"
                 )
     return noise
-
-
-def pixel_variance(mean, camera: Camera, noise: str, quantization: bool = True):
-    """Per-pixel noise variance (DN²) of the noise-free ``mean`` image for model ``noise``.
-
-    read² (+ max(mean, 0)/gain for "shot"/"gaussian") (+ 1/12 when ``quantization`` and the
-    camera quantises: the uniform-rounding-error model, valid when the other noise is ≳ 0.5 DN).
-    """
-    var = jnp.broadcast_to(jnp.asarray(camera.read_noise, mean.dtype) ** 2, mean.shape)
-    if noise in ("shot", "gaussian"):
-        var = var + jnp.maximum(mean, 0) / camera.gain
-    if quantization and camera.bits is not None:
-        var = var + 1.0 / 12.0
-    return var
 
 
 # ------------------------------------------------------------------------------------------
@@ -191,12 +145,44 @@ class CRLB(eqx.Module):
         """Bound on the std of the parameter called ``name``."""
         return self.std[..., self.names.index(name)]
 
+    def __repr__(self) -> str:
+        if isinstance(self.std, jax.core.Tracer):
+            return f"CRLB(traced, names={self.names})"
+        std = np.asarray(self.std)
+        parts = [f"{n}={_format(std[..., i])} {_unit(n)}".rstrip()
+                 for i, n in enumerate(self.names)]
+        batch = f", batch={std.shape[:-1]}" if std.ndim > 1 else ""
+        return f"CRLB(std: {', '.join(parts)}; noise={self.noise!r}{batch})"
+
 
 def _inverse(fisher):
-    """Inverse of symmetric positive definite matrices, equilibrated by their diagonal."""
+    """Inverse of symmetric positive definite matrices, equilibrated by their diagonal.
+
+    A parameter without information (zero or non-finite diagonal: e.g. a code outside the
+    image, or every pixel saturated) gets an infinite variance and no covariance; the others
+    are inverted as if it were fixed.
+    """
     d = jnp.sqrt(jnp.diagonal(fisher, axis1=-2, axis2=-1))
+    bad = ~(d > 0) | ~jnp.isfinite(d)
+    d = jnp.where(bad, 1.0, d)
     outer = d[..., :, None] * d[..., None, :]
-    return jnp.linalg.inv(fisher / outer) / outer
+    eye = jnp.eye(fisher.shape[-1], dtype=bool)
+    pair = bad[..., :, None] | bad[..., None, :]
+    inv = jnp.linalg.inv(jnp.where(pair, eye, fisher / outer)) / outer
+    return jnp.where(pair, jnp.where(eye, jnp.inf, 0.0), inv)
+
+
+def _unit(name: str) -> str:
+    base = name.split("[")[0]
+    return {"x": "px", "y": "px", "theta": "rad", "psf_sigma": "px", "background": "DN",
+            "contrast": "DN", "pixel_size": "units/px"}.get(base, "")
+
+
+def _format(value) -> str:
+    v = np.asarray(value, dtype=np.float64)
+    if v.ndim == 0:
+        return f"{v.item():.4g}"
+    return np.array2string(v, precision=4, threshold=6, separator=", ")
 
 
 # ------------------------------------------------------------------------------------------
@@ -320,15 +306,24 @@ def crlb(
     Raises
     ------
     ValueError
-        When the camera has no noise (``read_noise = 0`` and no ``gain``: infinite
-        information), for unknown nuisance names or noise models, or a bad scene.
+        For a pose without information (see Notes), when the camera has no noise
+        (``read_noise = 0`` and no ``gain``: infinite information), for unknown nuisance
+        names or noise models, or a bad scene.
 
     Notes
     -----
     Saturation at the full well is modelled by clipping the mean (saturated pixels carry no
     information); clipping at 0 and 2**bits − 1 by the quantiser is not modelled.
+
+    A parameter that no pixel informs (a code outside the image, every pixel saturated) has an
+    infinite bound: one scene then raises ``ValueError``; in a batch of poses its entries are
+    ``inf``. Concrete poses must be finite; a read noise whose variance underflows float64
+    (< 1e-150 DN) is rejected.
     """
     codes, poses = _as_scene(code, pose)
+    if not isinstance(camera, Camera):
+        raise TypeError(f"crlb expects a Camera, got {type(camera).__name__}")
+    batch = scene_batch(poses, "crlb")
     nuisance = tuple(nuisance)
     for name in nuisance:
         if name not in NUISANCE:
@@ -350,26 +345,33 @@ def crlb(
     perm = np.array([canonical.index(n) for n in wanted])
     names = POSE_NAMES + wanted[3:]
 
-    ndims = {np.ndim(p.x) for p in poses} | {np.ndim(p.y) for p in poses}
-    ndims |= {np.ndim(p.theta) for p in poses}
     geometry = dict(
         pixel_size=camera.pixel_size, psf_sigma=camera.psf_sigma, background=camera.background,
-        contrast=camera.contrast,
-        saturation=None if camera.full_well is None else camera.full_well / camera.gain)
+        contrast=camera.contrast, saturation=saturation_level(camera))
     static = (tuple(camera.shape), camera.sign, camera.quadrature, nuisance, reaches)
-    if ndims == {0}:
+    if batch == ():
         # arrays, not Python floats: filter_jit would make floats static (a compile per pose)
         poses = [Pose(*(jnp.asarray(f) for f in (p.x, p.y, p.theta))) for p in poses]
         mu, jac = _jacobian_jit(codes, poses, geometry, *static)
     else:
-        sizes = {np.shape(f)[0] for p in poses for f in (p.x, p.y, p.theta) if np.ndim(f)}
-        if not ndims <= {0, 1} or len(sizes) != 1:
-            raise ValueError("pose fields must be scalars or 1-D batches of one length")
-        (size,) = sizes
-        batched = [Pose(*(jnp.broadcast_to(jnp.asarray(f), (size,)) for f in (p.x, p.y, p.theta)))
+        batched = [Pose(*(jnp.broadcast_to(jnp.asarray(f), batch) for f in (p.x, p.y, p.theta)))
                    for p in poses]
         # the same compiled function as under a user's jax.vmap over poses
         mu, jac = jax.vmap(lambda ps: _jacobian_jit(codes, ps, geometry, *static))(batched)
     fisher = _weighted_fisher(mu, jac[..., perm], camera, noise, quantization)
     std = jnp.sqrt(jnp.diagonal(_inverse(fisher), axis1=-2, axis2=-1))
+    if batch == ():
+        _check_bound(std, names, camera)
     return CRLB(std=std, fisher=fisher, names=names, noise=noise)
+
+
+def _check_bound(std, names, camera: Camera) -> None:
+    """ValueError when the concrete bound of one scene has no finite pose entry."""
+    v = concrete(std)
+    if v is None or np.all(np.isfinite(v[:3])):
+        return
+    bad = [n for n, value in zip(names, v, strict=True) if not np.isfinite(value)]
+    sat = saturation_level(camera)
+    hint = "" if sat is None else f" or saturated (full_well/gain = {float(sat):g} DN)"
+    raise ValueError(f"crlb: no information on {', '.join(bad)}: the code lies outside the "
+                     f"image{hint}, or the contrast is 0")

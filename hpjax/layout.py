@@ -1,4 +1,4 @@
-"""The HP-code module grid (DESIGN §1): finders, dots, ID bits, and code-frame geometry.
+"""The HP-code module grid: finders, dots, ID bits, and code-frame geometry.
 
 An HP code is an N×N grid of square modules, N odd ≥ 17 (the published codes are 4k+1, e.g. 33
 and 37; fabricated N = 39 codes exist too, whose central module is a gap, not a dot). One period
@@ -26,6 +26,17 @@ FINDER_SIZE = 7
 
 FINDER_NAMES = ("corner", "right", "bottom")
 
+MAX_MODULES = 8191
+"""Largest N: the N×N module grid (67 M modules, ≈ 0.5 GB as float64 in the renderer) must fit
+in memory; larger codes are rejected on construction."""
+
+
+def _check_size(n: int) -> int:
+    if n > MAX_MODULES:
+        raise ValueError(f"n_modules = {n} exceeds {MAX_MODULES}: its {n}×{n} module grid would "
+                         f"take ≈ {8 * n * n / 2**30:.3g} GiB")
+    return n
+
 
 def _check_period(period) -> float:
     """``period`` as a positive finite float, else ValueError."""
@@ -44,7 +55,7 @@ def _check_n_modules(n_modules: int) -> int:
     n = int(n_modules)
     if n < 17 or n % 2 == 0:
         raise ValueError(f"n_modules must be odd and at least 17 (e.g. 33, 37, 39), got {n}")
-    return n
+    return _check_size(n)
 
 
 def id_bit_count(n_modules: int) -> int:
@@ -255,7 +266,7 @@ class DotPatch(HPCode):
     The periodic area of an HP code without its finders and ID: the layout of André et al.,
     IEEE T-ASE 2022, Fig. 4 (pose error vs number of periods, P = 5…31), where P < 9 cannot be an
     HP code (N ≥ 17 for the finders). Same code frame, period and module conventions as
-    :class:`HPCode` (DESIGN §2); :func:`hpjax.render`, :func:`hpjax.crlb` and
+    :class:`HPCode`; :func:`hpjax.render_image`, :func:`hpjax.crlb` and
     :func:`hpjax.refine` (``codes=``) / :func:`hpjax.refine_batch` take it. It has no finders, so
     :func:`hpjax.detect` cannot find it: the rough pose must come from elsewhere.
 
@@ -272,6 +283,7 @@ class DotPatch(HPCode):
             raise ValueError(f"n_modules must be an integer, got {n!r}")
         if int(n) < 3 or int(n) % 2 == 0:
             raise ValueError(f"a dot patch needs an odd number of modules ≥ 3, got {n}")
+        _check_size(int(n))
         period = _check_period(self.period)
         if isinstance(self.marker_id, bool) or self.marker_id != 0:
             raise ValueError(f"a dot patch carries no ID (marker_id 0), got {self.marker_id!r}")

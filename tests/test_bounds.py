@@ -243,3 +243,13 @@ def test_refine_reaches_bound_monte_carlo():
 def test_refine_reaches_bound_with_shot_noise():
     cam = dataclasses.replace(CAM, gain=2000.0, read_noise=0.005, quadrature=2)
     _check_efficiency(cam, 200, 1.15, 0.85, "gaussian", seed=2)
+
+
+def test_repr_shows_values_and_units():
+    text = repr(crlb(CODE, POSE, CAM))
+    std = np.asarray(crlb(CODE, POSE, CAM).std)
+    assert text.startswith("CRLB(std: x=") and "noise='read'" in text
+    assert f"x={std[0]:.4g} px" in text and f"theta={std[2]:.4g} rad" in text
+    assert "background=" in text and " DN" in text and "units/px" in text
+    batch = repr(crlb(CODE, hpjax.Pose(np.array([40.3, 40.4]), 39.6, 0.1), CAM))
+    assert "x=[" in batch and "batch=(2,)" in batch and "f64[" not in batch

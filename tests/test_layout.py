@@ -1,6 +1,7 @@
-"""Acceptance tests of the HP-code layout (DESIGN §1, §2): the module grid, IDs, geometry.
+"""Acceptance tests of the HP-code layout: the module grid, IDs, geometry.
 
-The expected N = 33 grid is written out here from the words of DESIGN §1, independently of
+The expected N = 33 grid is written out here from the published layout (André et al., IEEE
+T-ASE 2022), independently of
 ``hpjax.layout``'s helpers, and compared cell by cell.
 """
 
@@ -16,7 +17,8 @@ FINDERS = {"corner": (0, 0), "right": (0, N - 7), "bottom": (N - 7, 0)}
 
 
 def _expected_grid(n: int) -> np.ndarray:
-    """DESIGN §1, ID 0: dots at (even, even); three 7×7 finders (ring, gap ring, 3×3 core)."""
+    """The published layout, ID 0: dots at (even, even); three 7×7 finders (ring, gap ring,
+    3×3 core)."""
     grid = np.zeros((n, n), bool)
     for r in range(n):
         for c in range(n):
@@ -45,7 +47,7 @@ def test_grid_n33_id0_matches_design_cell_by_cell():
     assert grid.shape == (N, N) and grid.dtype == bool
     expected = _expected_grid(N)
     bad = np.argwhere(grid != expected)
-    assert bad.size == 0, f"{len(bad)} modules differ from DESIGN §1, first at {bad[:5].tolist()}"
+    assert bad.size == 0, f"{len(bad)} modules differ from the layout, first at {bad[:5].tolist()}"
 
 
 @pytest.mark.parametrize("name", list(FINDERS))
@@ -107,7 +109,7 @@ def test_id_bit_positions():
 WRONG_TYPE = (ValueError, TypeError)
 
 
-# N must be odd and ≥ 17 (4k+1 as in DESIGN §1; 4k+3 codes such as N = 39 exist too and are
+# N must be odd and ≥ 17 (4k+1 as published; 4k+3 codes such as N = 39 exist too and are
 # accepted by hpjax.layout, so 31 is not a bad N any more).
 @pytest.mark.parametrize("n", [16, 32, 34, 13, 15, 1, 0, -3, True])
 def test_bad_n_modules(n):

@@ -8,9 +8,11 @@ import numpy as np
 import pytest
 
 import hpjax
-from hpjax.bounds import noise_free_image
 from hpjax.estimate._marker import Marker
-from hpjax.estimate._refine import _TRACES, REFINE_STATUS, _GridCode, refine, refine_batch
+from hpjax.estimate._refine import REFINE_STATUS, refine, refine_batch
+from hpjax.estimate._refine_core import _TRACES
+from hpjax.estimate._refine_core import GridCode as _GridCode
+from hpjax.render._forward import noise_free_image
 
 CODE = hpjax.HPCode(17, period=6.0)
 TRUE = hpjax.Pose(40.3, 39.6, 0.1)
@@ -259,6 +261,16 @@ def test_refine_batch_noisy_std_is_the_crlb():
     assert np.asarray(status).tolist() == [0, 0]
 
 
+def test_refine_result_repr_and_status_names(clean_image):
+    res = refine_batch(clean_image, CODE, hpjax.Pose(40.35, 39.55, 0.101), 1.001, CAM)
+    assert res.status_name == "converged"
+    text = repr(res)
+    assert text.startswith("RefineResult(status=converged, pose=Pose(x=40.3 px")
+    assert "std_x=" in text and " px" in text and "rad" in text and "f64[" not in text
+    assert REFINE_STATUS[int(hpjax.estimate.RefineStatus.noise_dominated._value)] == (
+        "noise-dominated")
+
+
 def test_refine_batch_host_errors():
     with pytest.raises(ValueError, match="camera.shape"):
         refine_batch(jnp.zeros((2, 40, 48)), PATCH, PTRUE, 1.0, PCAM)
@@ -302,3 +314,21 @@ def test_throw_and_max_steps(clean_image):
     assert out.quality["refine_status"] == "max-steps"
     with pytest.raises(RuntimeError, match="max-steps"):
         refine(clean_image, [mk], CAM, max_steps=1, throw=True)
+
+
+def test_estimate_noise_gives_the_camera_for_refine():
+    """The read noise measured on the image itself (substrate and flat code areas) is within
+    5 % of the truth, and refine with that camera converges with χ²_red ≈ 1."""
+    cam = dataclasses.replace(CAM, background=200.0, contrast=600.0, read_noise=5.0)
+    img = hpjax.render_image(CODE, TRUE, cam, key=jax.random.key(11))
+    mk = _marker(TRUE)
+    ne = hpjax.estimate_noise(img, [mk])
+    assert ne.read_noise == pytest.approx(5.0, rel=0.05) and ne.gain is None
+    assert ne.n_pairs[0] > 1000 and "read_noise=" in str(ne)
+    guess = ne.camera([mk], psf_sigma=1.0)
+    assert guess.shape == SHAPE and guess.polarity == "bright"
+    (out,) = refine(img, [mk], guess)
+    assert out.quality["refine_status"] == "converged"
+    assert out.quality["refine_chi2"] == pytest.approx(1.0, abs=0.15)
+    with pytest.raises(TypeError, match="Marker"):
+        hpjax.estimate_noise(img, [TRUE])

@@ -1,4 +1,4 @@
-"""Acceptance tests of the differentiable renderer (DESIGN §4).
+"""Acceptance tests of the differentiable renderer.
 
 Small codes (N = 17, λ = 6 px at pixel size 1: modules of 3 px, a 51 px code) on small images,
 with few distinct compilations, so the whole file runs in well under a minute on two cores.
@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from hpjax import Camera, DotPatch, HPCode, Pose, render_image
-from hpjax.render import _optics
+from hpjax.render import _forward as _optics
 
 CODE = HPCode(17, period=6.0)
 CODE_B = HPCode(17, period=6.0, marker_id=1)
@@ -494,3 +494,10 @@ def test_bad_input():
         Camera((32, 32), full_well=1000.0)  # needs a gain
     with pytest.raises(ValueError):
         Camera((0, 32))
+
+
+def test_pose_repr_shows_values_and_units():
+    assert repr(Pose(1.5, 2.25, 0.125)) == "Pose(x=1.5 px, y=2.25 px, theta=0.125 rad)"
+    text = repr(Pose(np.array([1.0, 2.5]), np.array([3.0, 4.0]), np.array([0.1, 0.2])))
+    assert text == "Pose(x=[1. , 2.5] px, y=[3., 4.] px, theta=[0.1, 0.2] rad)"
+    assert Pose(np.zeros(3), 1.0, 0.0).shape == (3,)

@@ -273,6 +273,17 @@ def test_calibrate_matches_closed_form():
     assert int(u.dof) == 98
 
 
+def test_calibration_repr_shows_values_units_and_status():
+    d, f = _line_data()
+    r = sensor.calibrate(d, f, force_noise=SIGMA_F)
+    text = repr(r)
+    assert text.startswith(f"CalibrationResult(k={float(r.k):.6g} N/m, k_se=")
+    assert "offset=" in text and " N," in text and "status='ok'" in text
+    assert "f64[" not in text
+    assert sensor.FitStatus[sensor.FitStatus.singular].startswith("singular")
+    assert sensor.STATUS_MESSAGES[4].startswith("singular")
+
+
 def test_calibrate_quadratic_and_float32():
     d, f = _line_data(q=-2e5, n=400, sigma=0.1e-3)
     r = sensor.calibrate(d, f, quadratic=True, force_noise=0.1e-3)

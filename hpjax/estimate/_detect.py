@@ -10,6 +10,8 @@ import numpy as np
 
 from .._pose import Pose
 from ..layout import FINDER_SIZE
+from ..layout import _check_n_modules as check_n_modules
+from ..render._validate import check_int, check_number
 from ._decode import decode
 from ._finders import (
     CoarseCode,
@@ -21,6 +23,7 @@ from ._finders import (
 )
 from ._marker import Marker
 from ._phase import OK, STATUS_NAMES, EstimatorConfig, estimate_phase
+from ._saturation import flag_saturated
 
 SNAPSHOT_SIZES = (64, 80, 96, 128, 160, 192, 256, 320, 384, 512, 640, 768, 1024)
 """Snapshot sides (px) detect and the Tracker pick from: powers of two and 1.25× / 1.5× them
@@ -104,7 +107,7 @@ def _pad_batch(n: int) -> int:
 
 def detect(
     image,
-    period: float = 1.0,
+    period: float,
     *,
     n_modules: int | None = None,
     polarity: str | None = None,
@@ -120,6 +123,7 @@ def detect(
     ----------
     image : 2-D gray or RGB(A) array, any numeric dtype (DN).
     period : the codes' period λ in physical units (µm): pixel size = λ / pixel period.
+        Required (no default: a wrong period gives wrong pixel sizes silently).
     n_modules : expected N (odd ≥ 17); None accepts any.
     polarity : "bright" / "dark" to search one polarity only; None searches both.
     snapshot : snapshot size S (px) for the fine estimator; None picks the smallest of
@@ -142,14 +146,23 @@ def detect(
     with status "border" and its coarse pose; a failed fine estimate keeps its status name.
     Never raises for image content; ``ValueError`` for an invalid image or period.
     """
-    img = as_gray_image(image)
-    if not (isinstance(period, (int, float, np.floating, np.integer)) and period > 0
-            and math.isfinite(period)):
-        raise ValueError(f"period must be a positive number (physical units), got {period!r}")
+    if np.iscomplexobj(image):
+        raise TypeError("detect expects a real image, got complex values")
+    period = check_number(period, "period (physical units)", positive=True)
+    if n_modules is not None:
+        n_modules = check_n_modules(n_modules)
+    min_layout_match = check_number(min_layout_match, "min_layout_match", lo=0.0, hi=1.0)
     if polarity not in (None, "bright", "dark"):
         raise ValueError(f"polarity must be None, 'bright' or 'dark', got {polarity!r}")
-    if snapshot is not None and (int(snapshot) < 16 or int(snapshot) % 2):
+    if snapshot is not None and (check_int(snapshot, "snapshot") < 16 or int(snapshot) % 2):
         raise ValueError(f"snapshot must be an even size ≥ 16 px, got {snapshot!r}")
+    if downsample is not None:
+        check_int(downsample, "downsample", minimum=1)
+    if config is not None and not isinstance(config, EstimatorConfig):
+        raise TypeError(f"config must be an EstimatorConfig, got {type(config).__name__}")
+    if finder_options is not None and not isinstance(finder_options, dict):
+        raise TypeError(f"finder_options must be a dict, got {type(finder_options).__name__}")
+    img = as_gray_image(image)
     if min(img.shape) < 16:
         return []
     config = EstimatorConfig() if config is None else config
@@ -259,6 +272,7 @@ def _markers(img, coarse, period, n_modules, snapshot, config, min_layout_match,
                 quality=quality,
             )
         )
+    markers = flag_saturated(img, markers)
     markers.sort(key=lambda m: (m.id, float(m.pose.y), float(m.pose.x)))
     return markers
 

@@ -2,21 +2,41 @@
 
 from __future__ import annotations
 
+from numbers import Integral
+
 import equinox as eqx
 import jax.numpy as jnp
-import numpy as np
+
+from ._validate import MAX_INDEX, check_finite, check_int, concrete
 
 
 def _as_array(x):
     return None if x is None else jnp.asarray(x)
 
 
-def _concrete(x) -> float | None:
-    """``float(x)`` when x is concrete (not a tracer), else None."""
+def _as_shape(shape) -> tuple[int, int]:
+    """(rows, cols) as Python ints ≥ 1; TypeError / ValueError otherwise."""
     try:
-        return float(np.asarray(x))
-    except Exception:  # a tracer under jit/grad/vmap
-        return None
+        shape = tuple(shape)
+    except TypeError:
+        raise TypeError(f"Camera.shape must be (rows, cols), got {shape!r}") from None
+    if len(shape) != 2:
+        raise ValueError(f"Camera.shape must be (rows, cols), got {shape!r}")
+    for n in shape:
+        if isinstance(n, bool) or not isinstance(n, Integral):
+            raise TypeError(f"Camera.shape must hold integers, got {shape!r}")
+        if int(n) < 1:
+            raise ValueError(f"Camera.shape must be ≥ 1 px per side, got {shape!r}")
+    rows, cols = (int(n) for n in shape)
+    if rows * cols > MAX_INDEX:
+        raise ValueError(f"Camera.shape {rows}×{cols} has more than 2**31 − 1 pixels")
+    return rows, cols
+
+
+def _concrete(x) -> float | None:
+    """``float(x)`` when x is a concrete scalar (not a tracer), else None."""
+    v = concrete(x)
+    return None if v is None or v.size != 1 else float(v.reshape(()))
 
 
 POLARITIES = ("bright", "dark")
@@ -24,7 +44,7 @@ SHOT_NOISE = ("gaussian", "poisson")
 
 
 class Camera(eqx.Module):
-    """Camera and microscope model (DESIGN §4). Defaults give an ideal, noise-free float image.
+    """Camera and microscope model. Defaults give an ideal, noise-free float image.
 
     Parameters
     ----------
@@ -46,9 +66,12 @@ class Camera(eqx.Module):
         Static.
 
     Numeric fields are stored as JAX arrays, so they can be differentiated and vmapped.
+    Concrete values are checked on construction (one-line ``ValueError``/``TypeError``:
+    integer shape, finite values, σ, pixel size, gain and full well > 0, read noise and
+    contrast ≥ 0); fields traced inside ``jit``/``vmap`` are not.
     """
 
-    shape: tuple[int, int] = eqx.field(static=True)
+    shape: tuple[int, int] = eqx.field(static=True, converter=_as_shape)
     pixel_size: jnp.ndarray = eqx.field(converter=jnp.asarray, default=1.0)
     psf_sigma: jnp.ndarray = eqx.field(converter=jnp.asarray, default=1.0)
     polarity: str = eqx.field(static=True, default="bright")
@@ -62,26 +85,19 @@ class Camera(eqx.Module):
     shot_noise: str = eqx.field(static=True, default="gaussian")
 
     def __check_init__(self):
-        shape = tuple(self.shape)
-        if len(shape) != 2 or any(int(n) < 1 for n in shape):
-            raise ValueError(f"Camera.shape must be (rows, cols) ≥ 1, got {self.shape!r}")
         if self.polarity not in POLARITIES:
             raise ValueError(f"polarity must be one of {POLARITIES}, got {self.polarity!r}")
         if self.shot_noise not in SHOT_NOISE:
             raise ValueError(f"shot_noise must be one of {SHOT_NOISE}, got {self.shot_noise!r}")
-        if self.bits is not None and not 1 <= int(self.bits) <= 32:
+        if self.bits is not None and not 1 <= check_int(self.bits, "Camera.bits") <= 32:
             raise ValueError(f"bits must be in 1…32 (8, 10, 12, 16), got {self.bits!r}")
-        if int(self.quadrature) < 1:
-            raise ValueError(f"quadrature must be ≥ 1, got {self.quadrature!r}")
-        for name in ("pixel_size", "psf_sigma"):
-            v = _concrete(getattr(self, name))
-            if v is not None and not v > 0:
-                raise ValueError(f"Camera.{name} must be positive, got {v}")
-        for name in ("gain", "full_well", "read_noise"):
-            v = getattr(self, name)
-            v = None if v is None else _concrete(v)
-            if v is not None and v < 0:
-                raise ValueError(f"Camera.{name} must be non-negative, got {v}")
+        check_int(self.quadrature, "Camera.quadrature", minimum=1)
+        # concrete values only: fields traced under jit/vmap/grad are not inspected
+        for name in ("pixel_size", "psf_sigma", "gain", "full_well"):
+            check_finite(getattr(self, name), f"Camera.{name}", positive=True)
+        check_finite(self.read_noise, "Camera.read_noise", nonnegative=True)
+        check_finite(self.contrast, "Camera.contrast", nonnegative=True)
+        check_finite(self.background, "Camera.background")
         if self.full_well is not None and self.gain is None:
             raise ValueError("Camera.full_well needs gain (electrons per DN)")
 

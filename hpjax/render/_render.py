@@ -12,27 +12,21 @@ import numpy as np
 from .._pose import Pose
 from ..layout import HPCode
 from ._camera import Camera
-from ._optics import elements_per_pixel, scene_coverage, window_reach
+from ._forward import chunk_size, noise_free_image, window_reach
 from ._sensor import expose
-
-CHUNK_BUDGET = 1 << 21
-"""Elements of the largest intermediate per chunk of pixels (bounds memory)."""
-
-
-def _chunk_size(n_pix: int, order: int, codes, reaches) -> int:
-    c = max(64, CHUNK_BUDGET // elements_per_pixel(codes, reaches, order))
-    return int(min(c, n_pix))
+from ._validate import check_finite, check_memory
 
 
 @eqx.filter_jit
 def _render_one(codes, poses, camera, key, reaches, chunk):
-    cov = scene_coverage(codes, poses, camera.pixel_size, camera.psf_sigma, camera.shape,
-                         camera.quadrature, reaches, chunk)
-    signal = camera.background + camera.sign * camera.contrast * cov
+    signal = noise_free_image(
+        codes, poses, camera.shape, pixel_size=camera.pixel_size, psf_sigma=camera.psf_sigma,
+        background=camera.background, contrast=camera.contrast, sign=camera.sign,
+        quadrature=camera.quadrature, reaches=reaches, chunk=chunk)
     return expose(signal, camera, key)
 
 
-def _as_lists(code, pose):
+def _as_lists(code, pose, camera):
     codes = list(code) if isinstance(code, (list, tuple)) else [code]
     poses = list(pose) if isinstance(pose, (list, tuple)) else [pose]
     if len(codes) != len(poses):
@@ -45,7 +39,37 @@ def _as_lists(code, pose):
     for p in poses:
         if not isinstance(p, Pose):
             raise ValueError(f"render expects Pose objects, got {type(p).__name__}")
+    if not isinstance(camera, Camera):
+        raise TypeError(f"render expects a Camera, got {type(camera).__name__}")
     return tuple(codes), poses
+
+
+def scene_batch(poses, what: str = "render") -> tuple[int, ...]:
+    """The batch shape, () or (B,) with B ≥ 1, of a scene's poses (their fields broadcast);
+    ValueError for other shapes and for concrete non-finite values."""
+    try:
+        shape = np.broadcast_shapes(*(np.shape(f) for p in poses for f in (p.x, p.y, p.theta)))
+    except ValueError:
+        raise ValueError(f"{what}: the poses' fields do not broadcast to one batch") from None
+    if len(shape) > 1:
+        raise ValueError(f"{what}: pose fields must be scalars or 1-D batches, got shape {shape}")
+    if shape and shape[0] == 0:
+        raise ValueError(f"{what}: the pose batch is empty")
+    for p in poses:
+        for name, field in (("x", p.x), ("y", p.y), ("theta", p.theta)):
+            check_finite(field, f"{what}: pose.{name}")
+    return shape
+
+
+def check_scene_memory(codes, camera: Camera, batch: int, what: str = "render") -> None:
+    """ValueError before allocating when the images (and the codes' padded module grids, for
+    non-separable layouts) would not fit in memory."""
+    itemsize = np.dtype(jnp.result_type(float)).itemsize
+    n_bytes = batch * camera.shape[0] * camera.shape[1] * itemsize
+    for c in codes:
+        if c.grid_factors() is None:
+            n_bytes += (c.n_modules + 64) ** 2 * itemsize
+    check_memory(3 * n_bytes, f"{what} of {batch}×{camera.shape[0]}×{camera.shape[1]} px")
 
 
 def render_image(
@@ -70,24 +94,27 @@ def render_image(
 
     Differentiable in pose, ``pixel_size``, ``psf_sigma``, ``background`` and ``contrast``
     (``jax.grad`` and ``jax.jacfwd``); jit-compiled; usable under ``jax.vmap``.
+
+    Raises ``ValueError`` for a non-finite concrete pose, an empty or inconsistent pose batch
+    and images that would not fit in memory (estimated before allocating); traced poses are not
+    checked (a NaN pose then renders a NaN image).
     """
-    codes, poses = _as_lists(code, pose)
+    codes, poses = _as_lists(code, pose, camera)
+    batch = scene_batch(poses)
+    check_scene_memory(codes, camera, int(np.prod(batch)))
     # arrays, not Python floats: filter_jit would treat floats as static (one compile per pose)
-    poses = [Pose(jnp.asarray(p.x), jnp.asarray(p.y), jnp.asarray(p.theta)) for p in poses]
+    poses = [Pose(*(jnp.broadcast_to(jnp.asarray(f), batch) for f in (p.x, p.y, p.theta)))
+             for p in poses]
     reaches = tuple(window_reach(c, camera.pixel_size, camera.psf_sigma) for c in codes)
-    chunk = _chunk_size(int(np.prod(camera.shape)), camera.quadrature, codes, reaches)
-    batch = {np.ndim(p.x) for p in poses} | {np.ndim(p.y) for p in poses}
-    if batch == {0}:
+    n_pix = camera.shape[0] * camera.shape[1]
+    if batch == ():
+        chunk = chunk_size(n_pix, camera.quadrature, codes, reaches)
         return _render_one(codes, poses, camera, key, reaches, chunk)
-    if batch != {1}:
-        raise ValueError("pose fields must be scalars or 1-D batches of one length")
-    size = np.shape(poses[0].x)[0]
+    (size,) = batch
     if key is not None and jnp.ndim(jax.random.key_data(key) if _is_typed_key(key) else key) == 1:
         key = jax.random.split(key, size)
-    poses = [Pose(jnp.asarray(p.x), jnp.asarray(p.y), jnp.broadcast_to(p.theta, (size,)))
-             for p in poses]
     # vmap multiplies every per-chunk intermediate by the batch size: keep within the budget
-    chunk = max(64, chunk // size)
+    chunk = chunk_size(n_pix, camera.quadrature, codes, reaches, batch=size)
     return jax.vmap(lambda ps, k: _render_one(codes, ps, camera, k, reaches, chunk))(poses, key)
 
 

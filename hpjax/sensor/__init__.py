@@ -9,15 +9,17 @@ in :mod:`hpjax.sensor.simulate`. SI units; poses in px/rad with the pixel size i
 
 from . import simulate as simulate  # noqa: E402, I001  (uses the names above)
 from ._calibrate import STATUS_MESSAGES as STATUS_MESSAGES
-from ._calibrate import Aggregate as Aggregate
+from ._aggregate import Aggregate as Aggregate
+from ._aggregate import Summary as Summary
+from ._aggregate import aggregate as aggregate
 from ._calibrate import CalibrationResult as CalibrationResult
-from ._calibrate import Summary as Summary
+from ._calibrate import FitStatus as FitStatus
 from ._calibrate import ThicknessResult as ThicknessResult
-from ._calibrate import aggregate as aggregate
 from ._calibrate import calibrate as calibrate
 from ._calibrate import fit_thickness as fit_thickness
 from ._fibre import FibreContact as FibreContact
 from ._identify import IDENTIFY_STATUS as IDENTIFY_STATUS
+from ._identify import IdentifyStatus as IdentifyStatus
 from ._identify import StiffnessFit as StiffnessFit
 from ._identify import identify_stiffness as identify_stiffness
 from ._joint import CTJoint as CTJoint

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import warnings
 from collections.abc import Callable
-from typing import Any, NamedTuple
+from typing import Any
 
 import equinox as eqx
 import jax
@@ -26,13 +26,25 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 from ._checks import as_float_array, check_1d_pair, check_positive, is_concrete
 from ._joint import CTJoint
 
-STATUS_MESSAGES = (
-    "ok",
-    "not converged: maximum number of steps reached",
-    "failed: the solver diverged or gave non-finite parameters",
-    "did not move from its start: the start is already a minimum or the solver stalled",
-)
-"""Meaning of ``status_code`` 0, 1, 2, 3."""
+
+class FitStatus(eqx.Enumeration):
+    """Outcome of a sensor fit; ``status_code`` is the index of the item."""
+
+    ok = "ok"
+    max_steps = "not converged: maximum number of steps reached"
+    failed = "failed: the solver diverged or gave non-finite parameters"
+    not_moved = "did not move from its start: the start is already a minimum or the solver stalled"
+    singular = "singular: the data do not determine the parameters (infinite standard errors)"
+
+
+STATUS_MESSAGES = tuple(FitStatus[item] for item in FitStatus._name_to_item.values())
+"""Meaning of ``status_code`` 0…4 (the messages of :class:`FitStatus`)."""
+
+STIFFNESS_RANGE = (1e-2, 1e7)
+"""N/m: stiffnesses outside this range are implausible for a CT-joint sensor (a warning)."""
+
+MAX_DISPLACEMENT = 1e-2
+"""m: displacements beyond 1 cm are implausible for a CT-joint (µm given as m?): a warning."""
 
 _BACKENDS = ("optimistix", "jaxopt")
 
@@ -48,6 +60,14 @@ class _FitStatus(eqx.Module):
     status_code: Int[Array, "*batch"]
     num_steps: Int[Array, "*batch"]
     moved: Bool[Array, "*batch"]
+
+    def __repr__(self) -> str:
+        if isinstance(self.status_code, jax.core.Tracer):
+            return f"{type(self).__name__}(traced)"
+        status = self.status
+        status = status if isinstance(status, str) else list(status)
+        parts = [f"{name}={_fmt(getattr(self, name))} {unit}" for name, unit in self._units]
+        return f"{type(self).__name__}({', '.join(parts)}, status={status!r})"
 
     @property
     def converged(self) -> Bool[ArrayLike, "*batch"]:
@@ -93,6 +113,9 @@ class CalibrationResult(_FitStatus):
     dof: Int[Array, "*batch"]
     noise_scale: Float[Array, "*batch"]
 
+    _units = (("k", "N/m"), ("k_se", "N/m"), ("offset", "N"), ("offset_se", "N"),
+              ("quadratic", "N/m²"), ("residual_rms", "N"))
+
     @property
     def reduced_chi2(self) -> Float[ArrayLike, "*batch"]:
         return self.chi2 / self.dof
@@ -112,6 +135,9 @@ class ThicknessResult(_FitStatus):
     residual_rms, chi2, dof, noise_scale : as in :class:`CalibrationResult`.
     """
 
+    _units = (("t", "m"), ("t_se", "m"), ("k", "N/m"), ("k_se", "N/m"), ("offset", "N"),
+              ("stiffness_difference", "%"), ("residual_rms", "N"))
+
     t: Float[Array, "*batch"]
     t_se: Float[Array, "*batch"]
     k: Float[Array, "*batch"]
@@ -126,6 +152,13 @@ class ThicknessResult(_FitStatus):
     chi2: Float[Array, "*batch"]
     dof: Int[Array, "*batch"]
     noise_scale: Float[Array, "*batch"]
+
+
+def _fmt(value) -> str:
+    v = np.asarray(value, dtype=np.float64)
+    if v.ndim == 0:
+        return f"{v.item():.6g}"
+    return np.array2string(v, precision=6, threshold=8, separator=", ")
 
 
 # ------------------------------------------------------------------------------------------
@@ -242,11 +275,9 @@ def _least_squares(
 
     finite = jnp.all(jnp.isfinite(p))
     moved = jnp.max(jnp.abs(p - p0)) > move_tol
-    code = jnp.where(
-        finite & solver_ok,
-        jnp.where(moved, 0, 3),
-        jnp.where(finite & hit_max, 1, 2),
-    )
+    S = FitStatus
+    status = S.where(finite & solver_ok, S.where(moved, S.ok, S.not_moved),
+                     S.where(finite & hit_max, S.max_steps, S.failed))
 
     r = _residuals(p, args)
     jac = jax.jacfwd(_residuals)(p, args)
@@ -254,8 +285,16 @@ def _least_squares(
     chi2 = jnp.sum(r**2)
     dof = n - n_par
     noise_scale = jnp.asarray(1.0, p.dtype) if noise_known else jnp.sqrt(chi2 / dof)
-    cov_scaled = jnp.linalg.inv(jac.T @ jac)
+    jtj = jac.T @ jac
+    cov_scaled = jnp.linalg.inv(jtj)
     cov = cov_scaled * jnp.outer(scales, scales) * noise_scale**2
+    # an infinite standard error (e.g. a constant displacement under vmap) is not ok: the
+    # correlation matrix of the parameters is (numerically) singular
+    norm = jnp.sqrt(jnp.diagonal(jtj))
+    corr = jtj / jnp.outer(norm, norm)
+    singular = ~jnp.all(jnp.isfinite(jnp.diagonal(cov))) | ~jnp.all(norm > 0) | (
+        jnp.linalg.eigvalsh(jnp.where(jnp.isfinite(corr), corr, 0.0))[0] < 1e-10)
+    code = S.where((status != S.failed) & singular, S.singular, status)._value
     theta = p * scales
     rms = jnp.sqrt(jnp.mean((model(theta, d) - f) ** 2))
     return dict(
@@ -299,16 +338,64 @@ def _prepare(
         noise_known = False
     else:
         sigma_f = as_float_array(force_noise, "force_noise").astype(dtype)
+        _check_noise_shape(sigma_f, d, "force_noise")
         check_positive(sigma_f, "force_noise")
         noise_known = True
     if displacement_noise is None:
         sigma_d = None
     else:
         sigma_d = as_float_array(displacement_noise, "displacement_noise").astype(dtype)
+        _check_noise_shape(sigma_d, d, "displacement_noise")
         sd = np.asarray(sigma_d) if is_concrete(sigma_d) else None
         if sd is not None and (not np.all(np.isfinite(sd)) or np.any(sd < 0)):
             raise ValueError(f"displacement_noise must be finite and ≥ 0, got {sigma_d}")
     return d, f, sigma_f, sigma_d, noise_known, f_scale
+
+
+def _check_noise_shape(sigma: Array, d: Array, name: str) -> None:
+    if sigma.shape not in ((), d.shape):
+        raise ValueError(f"{name} must be a scalar or one value per point ({d.shape[0]}), got "
+                         f"shape {sigma.shape}")
+
+
+def _check_options(max_steps, rtol, atol, move_tol, starts) -> None:
+    """One-line errors for the solver options and concrete non-finite starts."""
+    if isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)):
+        raise TypeError(f"max_steps must be an integer, got {max_steps!r}")
+    if int(max_steps) < 1:
+        raise ValueError(f"max_steps must be ≥ 1, got {max_steps}")
+    for name, tol in (("rtol", rtol), ("atol", atol)):
+        if tol is not None and not (np.isfinite(tol) and tol > 0):
+            raise ValueError(f"{name} must be positive and finite, got {tol!r}")
+    if not (np.isfinite(move_tol) and move_tol >= 0):
+        raise ValueError(f"move_tol must be finite and ≥ 0, got {move_tol!r}")
+    for name, value in starts.items():
+        if value is not None and is_concrete(value):
+            if np.ndim(value) != 0 or not np.isfinite(np.asarray(value, dtype=float)):
+                raise ValueError(f"{name} must be a finite scalar, got {value!r}")
+
+
+def _unit(x: Array) -> Array:
+    """A power of two near max|x| (1 for zeros): dividing by it is exact and brings the data to
+    O(1), so the fit gives the same relative answer in any unit (m or µm, N or mN)."""
+    top = jax.lax.stop_gradient(jnp.max(jnp.abs(x)))
+    return jnp.where(top > 0, jnp.exp2(jnp.round(jnp.log2(jnp.where(top > 0, top, 1.0)))), 1.0)
+
+
+def _plausibility(result: CalibrationResult, d: Array) -> None:
+    """Warnings for CT-joint data that look like a unit slip (host side, concrete values)."""
+    if not is_concrete(result.k, d):
+        return
+    top = float(np.max(np.abs(np.asarray(d))))
+    if top > MAX_DISPLACEMENT:
+        warnings.warn(f"calibrate: displacements up to {top:.3g} m are implausible for a CT-joint "
+                      "(SI units expected: were they given in µm?)", UserWarning, stacklevel=3)
+    k = np.asarray(result.k, dtype=float)
+    lo, hi = STIFFNESS_RANGE
+    if k.ndim == 0 and bool(result.ok) and np.isfinite(k) and not lo <= abs(k) <= hi:
+        warnings.warn(f"calibrate: k = {float(k):.3g} N/m is outside the plausible range "
+                      f"{STIFFNESS_RANGE[0]:g}…{STIFFNESS_RANGE[1]:g} N/m of a CT-joint (check the "
+                      "units: m and N)", UserWarning, stacklevel=3)
 
 
 def _cast(result, like: Array, *data: ArrayLike):
@@ -327,8 +414,8 @@ def calibrate(
     displacement: Float[ArrayLike, " _n"],
     force: Float[ArrayLike, " _n"],
     *,
-    force_noise: Float[ArrayLike, ""] | None = None,
-    displacement_noise: Float[ArrayLike, ""] | None = None,
+    force_noise: Float[ArrayLike, "*_s"] | None = None,
+    displacement_noise: Float[ArrayLike, "*_s"] | None = None,
     quadratic: bool = False,
     k0: Float[ArrayLike, ""] | None = None,
     offset0: Float[ArrayLike, ""] | None = None,
@@ -345,7 +432,8 @@ def calibrate(
     ----------
     displacement : (n,) relative displacement δy of the codes (m), e.g. ``measure(...).dy``.
     force : (n,) reference force (N).
-    force_noise : std of the reference sensor (N), e.g. 0.27 mN in André et al. Given, it
+    force_noise : std of the reference sensor (N), a scalar or one per point, e.g. 0.27 mN in
+        André et al. Given, it
         whitens the residuals and the standard errors use it as is; omitted, they use the
         residual estimate √(χ²/(n − p)) (dof-corrected).
     displacement_noise : std of δy (m); needs ``force_noise``. Residuals are then whitened by
@@ -366,26 +454,40 @@ def calibrate(
     Returns
     -------
     CalibrationResult, with ``.k`` (N/m), ``.k_se``, ``.offset`` (N), ``.residual_rms`` (N),
-    ``.status`` / ``.converged``.
+    ``.status`` / ``.converged`` (:class:`FitStatus`; "singular" when a standard error is not
+    finite, e.g. a constant displacement inside ``vmap``).
+
+    Raises one-line ``ValueError``/``TypeError`` for bad data (non-finite, mismatched, too
+    short, constant δy), ``max_steps`` < 1, non-finite ``k0``/``offset0`` and noise arrays that
+    are neither scalars nor one value per point. Warns (``UserWarning``) when concrete
+    displacements exceed 1 cm or the fitted k lies outside 0.01…1e7 N/m: CT-joint data in
+    µm instead of m look so.
 
     Notes
     -----
-    Parameters are scaled to O(1) by k_s = std(F)/std(δy), F_s = std(F) and q_s = k_s/max|δy|;
+    The data are first divided by powers of two near max|δy| and max|F| (exact), so any unit
+    gives the same relative answer; then the parameters are scaled to O(1) by
+    k_s = std(F)/std(δy), F_s = std(F) and q_s = k_s/max|δy|;
     the covariance is ``σ²·(JᵀJ)⁻¹`` with J the Jacobian of the whitened residuals at the
     solution. Gradients of ``.k`` with respect to the data flow through optimistix's implicit
     adjoint (the scales are held constant, which leaves the derivative unchanged).
     """
     n_params = 3 if quadratic else 2
+    _check_options(max_steps, rtol, atol, move_tol, {"k0": k0, "offset0": offset0})
+    d_in, f_in, _, _, _, _ = _prepare(displacement, force, force_noise, displacement_noise,
+                                      n_params)
+    # exact power-of-two units: the fit runs on O(1) data whatever the caller's units
+    du, fu = _unit(d_in), _unit(f_in)
     d, f, sigma_f, sigma_d, noise_known, f_scale = _prepare(
-        displacement, force, force_noise, displacement_noise, n_params
-    )
+        d_in / du, f_in / fu, None if force_noise is None else jnp.asarray(force_noise) / fu,
+        None if displacement_noise is None else jnp.asarray(displacement_noise) / du, n_params)
     d_std = jax.lax.stop_gradient(jnp.std(d))
     k_scale = f_scale / jnp.where(d_std > 0, d_std, 1.0)
     d_max = jax.lax.stop_gradient(jnp.max(jnp.abs(d)))
     q_scale = k_scale / jnp.where(d_max > 0, d_max, 1.0)
     zero = jnp.zeros((), d.dtype)
-    p_k = zero if k0 is None else jnp.asarray(k0, d.dtype) / k_scale
-    p_b = zero if offset0 is None else jnp.asarray(offset0, d.dtype) / f_scale
+    p_k = zero if k0 is None else jnp.asarray(k0, d.dtype) * du / fu / k_scale
+    p_b = zero if offset0 is None else jnp.asarray(offset0, d.dtype) / fu / f_scale
     if quadratic:
         scales = jnp.stack([k_scale, f_scale, q_scale])
         p0 = jnp.stack([p_k, p_b, zero])
@@ -402,13 +504,17 @@ def calibrate(
     if not quadratic:
         theta = jnp.concatenate([theta, zero[None]])
         cov = jnp.pad(cov, ((0, 1), (0, 1)))
-    se = jnp.sqrt(jnp.diagonal(cov))
-    return _cast(CalibrationResult(
+    unit = jnp.stack([fu / du, fu, fu / du**2])  # back to the caller's units
+    se = jnp.sqrt(jnp.diagonal(cov)) * unit  # before the covariance, which may underflow
+    theta, cov = theta * unit, cov * jnp.outer(unit, unit)
+    result = _cast(CalibrationResult(
         k=theta[0], k_se=se[0], offset=theta[1], offset_se=se[1], quadratic=theta[2],
-        quadratic_se=se[2], covariance=cov, residual_rms=out["rms"], chi2=out["chi2"],
-        dof=out["dof"], noise_scale=out["noise_scale"], status_code=out["status_code"],
-        num_steps=out["num_steps"], moved=out["moved"],
+        quadratic_se=se[2], covariance=cov, residual_rms=out["rms"] * fu, chi2=out["chi2"],
+        dof=out["dof"], noise_scale=out["noise_scale"],
+        status_code=out["status_code"], num_steps=out["num_steps"], moved=out["moved"],
     ), d, displacement, force)
+    _plausibility(result, d_in)
+    return result
 
 
 def _line2(theta: Array, d: Array) -> Array:
@@ -430,8 +536,8 @@ def fit_thickness(
     force: Float[ArrayLike, " _n"],
     joint: CTJoint,
     *,
-    force_noise: Float[ArrayLike, ""] | None = None,
-    displacement_noise: Float[ArrayLike, ""] | None = None,
+    force_noise: Float[ArrayLike, "*_s"] | None = None,
+    displacement_noise: Float[ArrayLike, "*_s"] | None = None,
     backend: str = "optimistix",
     rtol: float | None = None,
     atol: float | None = None,
@@ -446,6 +552,7 @@ def fit_thickness(
     as in :func:`calibrate`. The result reports the % difference to the nominal thickness and
     theoretical stiffness.
     """
+    _check_options(max_steps, rtol, atol, move_tol, {})
     d, f, sigma_f, sigma_d, noise_known, f_scale = _prepare(
         displacement, force, force_noise, displacement_noise, 2
     )
@@ -472,71 +579,3 @@ def fit_thickness(
         chi2=out["chi2"], dof=out["dof"], noise_scale=out["noise_scale"],
         status_code=out["status_code"], num_steps=out["num_steps"], moved=out["moved"],
     ), d, displacement, force)
-
-
-# ------------------------------------------------------------------------------------------
-# aggregation of several runs / sensors (host side)
-
-
-class Summary(NamedTuple):
-    """mean ± std (ddof = 1) of n values; ``sem`` = std/√n."""
-
-    mean: float
-    std: float
-    n: int
-    sem: float
-
-    def __str__(self) -> str:
-        return f"{self.mean:.6g} ± {self.std:.2g} (n = {self.n})"
-
-
-class Aggregate(NamedTuple):
-    """:func:`aggregate` output: over all values, per group, and over the group means."""
-
-    overall: Summary
-    groups: dict[Any, Summary]
-    between: Summary | None
-    n_excluded: int
-
-
-def _summary(v: np.ndarray, ddof: int) -> Summary:
-    n = int(v.size)
-    mean = float(np.mean(v)) if n else float("nan")
-    std = float(np.std(v, ddof=ddof)) if n > ddof else float("nan")
-    return Summary(mean, std, n, std / np.sqrt(n) if n else float("nan"))
-
-
-def aggregate(
-    values: CalibrationResult | ThicknessResult | ArrayLike | list | tuple,
-    groups: ArrayLike | list | tuple | None = None,
-    *,
-    ddof: int = 1,
-) -> Aggregate:
-    """Mean ± std of several fits (runs, sensors), e.g. André et al.'s ``k = 667 ± 1 N/m``.
-
-    ``values``: a batched :class:`CalibrationResult`/:class:`ThicknessResult` (its ``.k``;
-    fits whose status is not ok are excluded and counted) or an array. ``groups``: a label per
-    value (e.g. the sensor index), same shape; gives per-group summaries and the summary of the
-    group means (``between``: the sensor-to-sensor spread).
-    """
-    if isinstance(values, _FitStatus):
-        v = np.asarray(values.k, dtype=float).ravel()
-        keep = np.asarray(values.ok).ravel() & np.isfinite(v)
-    else:
-        v = np.asarray(values, dtype=float).ravel()
-        keep = np.isfinite(v)
-    g = None
-    if groups is not None:
-        g = np.asarray(groups).ravel()
-        if g.shape != v.shape:
-            raise ValueError(f"groups has {g.size} labels for {v.size} values")
-    overall = _summary(v[keep], ddof)
-    per: dict[Any, Summary] = {}
-    between = None
-    if g is not None:
-        for label in np.unique(g):
-            sel = (g == label) & keep
-            per[label.item() if hasattr(label, "item") else label] = _summary(v[sel], ddof)
-        means = np.array([s.mean for s in per.values() if s.n > 0])
-        between = _summary(means, ddof)
-    return Aggregate(overall, per, between, int(np.sum(~keep)))

@@ -15,7 +15,16 @@ from jaxtyping import Array, ArrayLike, Float, Int
 
 from ._checks import as_float_array, check_1d_pair
 
-IDENTIFY_STATUS = ("ok", "no near-linear segment of min_points samples after contact")
+
+class IdentifyStatus(eqx.Enumeration):
+    """Outcome of :func:`identify_stiffness`; ``status_code`` is the index of the item."""
+
+    ok = "ok"
+    no_segment = "no near-linear segment of min_points samples after contact"
+
+
+IDENTIFY_STATUS = tuple(IdentifyStatus[item] for item in IdentifyStatus._name_to_item.values())
+"""Messages of :class:`IdentifyStatus`, indexed by ``status_code``."""
 
 
 class StiffnessFit(eqx.Module):
@@ -158,5 +167,6 @@ def _identify_core(x, y, start, tol, min_points, significance):
         dm_mean=xm + x_shift,
         nonlinearity=nonlin[jj],
         noise=noise,
-        status_code=jnp.where(ok, 0, 1).astype(jnp.int32),
+        status_code=IdentifyStatus.where(ok, IdentifyStatus.ok,
+                                         IdentifyStatus.no_segment)._value.astype(jnp.int32),
     )

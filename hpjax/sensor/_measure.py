@@ -2,8 +2,8 @@
 
 André et al., "Sensing forces and displacements with HP codes" (IEEE T-ASE 2022): one code on
 the part of the sensor fixed to the robot, one on the mobile tip. Their relative pose, in the
-fixed code's axes (DESIGN §2), gives the force ``F = k·δy`` along the sensor axis (the fixed
-code's v axis) and the out-of-axis motions δx, δθ (couplings, misalignment, sliding); the mobile
+fixed code's axes, gives the force ``F = k·δy`` along the sensor axis (the fixed code's v
+axis) and the out-of-axis motions δx, δθ (couplings, misalignment, sliding); the mobile
 code's own motion after the first contact gives the object's displacement ``δm = y_m − y_mc``.
 """
 
@@ -41,8 +41,8 @@ def relative_pose(
     """Pose of the mobile code in the axes of the fixed code: ``[..., (x, y, θ)]`` in m, m, rad.
 
     ``R(−θ_f)·(p_m − p_f)·s·length_unit`` and ``θ_m − θ_f`` (wrapped), with s the pixel size
-    (physical units per px, µm by convention, hence ``length_unit = 1e-6`` m per unit). The
-    poses follow DESIGN §2 (px, θ clockwise on screen).
+    (physical units per px, µm by convention, hence ``length_unit = 1e-6`` m per unit); the
+    poses in px and rad (θ clockwise on screen).
     """
     f = _pose_array(fixed, "fixed")
     m = _pose_array(mobile, "mobile")

@@ -7,7 +7,7 @@
     pose streams with HP-code measurement noise, plus a noisy reference force.
 
 Pure JAX functions of a PRNG key (vmap over keys for Monte-Carlo studies), SI units except the
-poses, which follow DESIGN §2 (px, rad) with the pixel size in µm/px.
+poses (px, rad, θ clockwise on screen) with the pixel size in µm/px.
 """
 
 from __future__ import annotations

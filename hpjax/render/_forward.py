@@ -1,8 +1,14 @@
-"""Continuous image of a code: module squares blurred by a Gaussian PSF, integrated over pixels.
+"""The forward model of hpjax: a scene's noise-free image and its pixel noise variance.
+
+:func:`hpjax.render_image` (which adds the noise), :func:`hpjax.crlb` (its Jacobian) and
+:func:`hpjax.refine` (the model it fits) all evaluate the image through this module, in chunks
+of pixels sized by one memory budget (:data:`CHUNK_BUDGET`).
+
+Continuous image of a code: module squares blurred by a Gaussian PSF, integrated over pixels.
 
 A square module convolved with an isotropic Gaussian separates, in the code axes (u, v), into a
 product of erf differences, so the blurred coverage at a point is ``Σ M[r, c]·B_r(v)·A_c(u)``
-over the modules near it (DESIGN §4); for a separable grid (:meth:`HPCode.grid_factors`, a dot
+over the modules near it; for a separable grid (:meth:`HPCode.grid_factors`, a dot
 patch) the double sum is a product of two single sums. Each sum is written over module edges,
 ½ Σ_j (M_{j−1} − M_j)·erf(z_j), so each edge's erf is evaluated once, and only at the edges
 within the PSF's reach (beyond, erf = ∓1 to within 1e-10). The derivatives are in closed form
@@ -13,6 +19,7 @@ the smooth blurred field.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
@@ -22,6 +29,10 @@ from ..layout import HPCode
 
 TAIL_SIGMAS = 6.5
 """The PSF is truncated beyond this many σ (its erf tail is < 1e-10 there)."""
+
+CHUNK_BUDGET = 1 << 22
+"""Elements of the kernel's largest intermediate per chunk of pixels, forward-mode tangents and
+batch included: every evaluation of the model is chunked to stay under it (bounds memory)."""
 
 
 def gauss_legendre(order: int) -> tuple[np.ndarray, np.ndarray]:
@@ -230,3 +241,83 @@ def scene_coverage(codes, poses, pixel_size, psf_sigma, shape, order, reaches, c
 
     out = jax.lax.map(one_chunk, (px, py))
     return out.reshape(-1)[:n_pix].reshape(rows, cols)
+
+
+def chunk_size(n_pix: int, order: int, codes, reaches, n_tangents: int = 0,
+               batch: int = 1) -> int:
+    """Pixels per chunk so that one chunk stays under :data:`CHUNK_BUDGET`.
+
+    ``n_tangents`` is the number of forward-mode tangents carried along (``jacfwd``,
+    ``linearize``); ``batch`` the number of images evaluated at once (``vmap``), which
+    multiplies every intermediate.
+    """
+    per_pixel = elements_per_pixel(codes, reaches, order, n_tangents) * batch
+    n_chunks = max(1, math.ceil(n_pix * per_pixel / CHUNK_BUDGET))
+    return int(max(1, math.ceil(n_pix / n_chunks)))
+
+
+def coverage_at(code: HPCode, pose, pixel_size, psf_sigma, px, py, order: int,
+                reach: float | None, chunk: int):
+    """:func:`code_coverage` at flat pixel centres ``px, py`` (px), ``chunk`` pixels at a time."""
+    n = px.shape[0]
+    ch = min(int(chunk), n)
+    n_chunks = -(-n // ch)
+    if n_chunks == 1:
+        return code_coverage(code, pose, pixel_size, psf_sigma, px, py, order, reach)
+    pad = n_chunks * ch - n
+    xy = (jnp.pad(px, (0, pad)).reshape(n_chunks, ch), jnp.pad(py, (0, pad)).reshape(n_chunks, ch))
+    out = jax.lax.map(lambda a: code_coverage(code, pose, pixel_size, psf_sigma, a[0], a[1],
+                                              order, reach), xy)
+    return out.reshape(-1)[:n]
+
+
+def signal_levels(coverage, background, contrast, sign, saturation=None):
+    """``background + sign·contrast·coverage`` (DN), clipped at ``saturation`` (DN) when given."""
+    signal = background + sign * contrast * coverage
+    return signal if saturation is None else jnp.minimum(signal, saturation)
+
+
+def saturation_level(camera):
+    """The full-well level (DN), ``full_well/gain``, or None when the camera does not clip."""
+    return None if camera.full_well is None else camera.full_well / camera.gain
+
+
+def noise_free_image(codes: Sequence[HPCode], poses, shape, *, pixel_size, psf_sigma,
+                     background, contrast, sign, quadrature: int, reaches,
+                     chunk: int | None = None, saturation=None):
+    """Noise-free signal (DN) of a scene of codes on a ``shape`` image.
+
+    ``background + sign·contrast·coverage``, clipped at ``saturation`` (DN, the full well) when
+    given: the image :func:`hpjax.render_image` draws its noise around, before quantisation.
+
+    Parameters
+    ----------
+    codes, poses : sequences of :class:`HPCode` and scalar :class:`Pose` (px, rad).
+    shape : (rows, cols) (px), static.
+    pixel_size : physical units per px. psf_sigma : px. background, contrast : DN.
+    sign : +1 (bright dots) or −1 (dark dots).
+    quadrature : Gauss–Legendre order of the pixel-aperture integral, static.
+    reaches : per code, the PSF's reach in modules (static float) or None (whole grid); see
+        :func:`window_reach`.
+    chunk : pixels per chunk (static); None: :func:`chunk_size` without tangents.
+    """
+    shape = (int(shape[0]), int(shape[1]))
+    if chunk is None:
+        chunk = chunk_size(shape[0] * shape[1], quadrature, codes, reaches)
+    cov = scene_coverage(tuple(codes), list(poses), pixel_size, psf_sigma, shape, quadrature,
+                         tuple(reaches), int(chunk))
+    return signal_levels(cov, background, contrast, sign, saturation)
+
+
+def pixel_variance(mean, camera, noise: str, quantization: bool = True):
+    """Per-pixel noise variance (DN²) of the noise-free ``mean`` image for model ``noise``.
+
+    read² (+ max(mean, 0)/gain for "shot"/"gaussian") (+ 1/12 when ``quantization`` and the
+    camera quantises: the uniform-rounding-error model, valid when the other noise is ≳ 0.5 DN).
+    """
+    var = jnp.broadcast_to(jnp.asarray(camera.read_noise, mean.dtype) ** 2, mean.shape)
+    if noise in ("shot", "gaussian"):
+        var = var + jnp.maximum(mean, 0) / camera.gain
+    if quantization and camera.bits is not None:
+        var = var + 1.0 / 12.0
+    return var
