@@ -33,8 +33,8 @@ in memory; larger codes are rejected on construction."""
 
 def _check_size(n: int) -> int:
     if n > MAX_MODULES:
-        raise ValueError(f"n_modules = {n} exceeds {MAX_MODULES}: its {n}×{n} module grid would "
-                         f"take ≈ {8 * n * n / 2**30:.3g} GiB")
+        raise ValueError(f"n_modules = {n} exceeds the largest supported N = {MAX_MODULES} (its "
+                         f"module grid: {n}×{n}, ≈ {8 * n * n / 2**30:.3g} GiB as float64)")
     return n
 
 

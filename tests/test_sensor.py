@@ -1,4 +1,4 @@
-"""hpjax.sensor: CT-joint model, pose streams → force, contact detection, calibration (issue 4)."""
+"""hpjax.sensor: CT-joint model, pose streams → force, contact detection, calibration."""
 
 import sys
 

@@ -106,6 +106,12 @@ ERRORS = [
      lambda: hpjax.detect(np.zeros((4, 4, 5)), period=6.0, n_modules=34), ValueError, "odd"),
     ("detect(snapshot=64.5)", _detect(period=6.0, snapshot=64.5), TypeError, "snapshot"),
     ("detect(downsample=0)", _detect(period=6.0, downsample=0), ValueError, "downsample"),
+    # estimate_noise
+    ("estimate_noise of a complex image",
+     lambda: hpjax.estimate_noise(np.zeros((32, 32), complex)), TypeError, "complex"),
+    ("estimate_noise psf_sigma=nan",
+     lambda: hpjax.estimate_noise(np.zeros((32, 32)), psf_sigma=np.nan), ValueError,
+     "psf_sigma"),
     # sensor.calibrate
     ("calibrate max_steps=0", lambda: sensor.calibrate(*_line(), max_steps=0), ValueError,
      "max_steps"),

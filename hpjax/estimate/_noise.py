@@ -23,6 +23,7 @@ from .._pose import Pose
 from ..layout import HPCode
 from ..render._camera import Camera
 from ..render._render import render_image
+from ..render._validate import check_number
 from ._detect import as_gray_image
 from ._marker import Marker
 from ._saturation import footprint, full_scale_level
@@ -138,9 +139,10 @@ def estimate_noise(image, markers: Sequence[Marker] = (), *,
     :class:`NoiseEstimate`; ``.camera(markers)`` builds the :class:`hpjax.Camera` for
     :func:`hpjax.refine`. Pixels at the image's full scale (saturated) are left out.
     """
+    if np.iscomplexobj(image):
+        raise TypeError("estimate_noise expects a real image, got complex values")
     img = as_gray_image(image)
-    if not np.isfinite(psf_sigma) or psf_sigma <= 0:
-        raise ValueError(f"psf_sigma must be positive and finite, got {psf_sigma!r}")
+    psf_sigma = check_number(psf_sigma, "psf_sigma", positive=True)
     usable = np.isfinite(img)
     top = full_scale_level(img)
     if top is not None:
