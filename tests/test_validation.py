@@ -254,8 +254,11 @@ def test_calibrate_vmapped_constant_displacement_is_not_ok():
 
 def test_calibrate_micrometres_warn():
     d, f = _line()
-    with pytest.warns(UserWarning, match="µm"):
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
         r = sensor.calibrate(d * 1e6, f)  # µm given where m are expected
+    messages = [str(w.message) for w in caught if w.category is UserWarning]
+    assert any("µm" in m for m in messages) and any("plausible range" in m for m in messages)
     assert float(r.k) == pytest.approx(667e-6, rel=0.05)  # the fit itself is right in N/µm
     with warnings.catch_warnings():
         warnings.simplefilter("error")
