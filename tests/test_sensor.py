@@ -1,4 +1,4 @@
-"""hpjax.sensor: CT-joint model, pose streams → force, contact detection, calibration (issue 4)."""
+"""hpjax.sensor: CT-joint model, pose streams → force, contact detection, calibration."""
 
 import sys
 
@@ -271,6 +271,17 @@ def test_calibrate_matches_closed_form():
     s2 = np.sum((f - A @ coef) ** 2) / (len(d) - 2)
     assert float(u.k_se) == pytest.approx(np.sqrt(s2 * np.linalg.inv(A.T @ A)[0, 0]), rel=1e-8)
     assert int(u.dof) == 98
+
+
+def test_calibration_repr_shows_values_units_and_status():
+    d, f = _line_data()
+    r = sensor.calibrate(d, f, force_noise=SIGMA_F)
+    text = repr(r)
+    assert text.startswith(f"CalibrationResult(k={float(r.k):.6g} N/m, k_se=")
+    assert "offset=" in text and " N," in text and "status='ok'" in text
+    assert "f64[" not in text
+    assert sensor.FitStatus[sensor.FitStatus.singular].startswith("singular")
+    assert sensor.STATUS_MESSAGES[4].startswith("singular")
 
 
 def test_calibrate_quadratic_and_float32():

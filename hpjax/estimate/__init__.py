@@ -16,6 +16,8 @@ from ._frame import first_failure as first_failure
 from ._frame import measure_windows as measure_windows
 from ._frame import window_origins as window_origins
 from ._marker import Marker as Marker
+from ._noise import NoiseEstimate as NoiseEstimate
+from ._noise import estimate_noise as estimate_noise
 from ._phase import STATUS_NAMES as STATUS_NAMES
 from ._phase import EstimateStatus as EstimateStatus
 from ._phase import EstimatorConfig as EstimatorConfig
@@ -23,7 +25,9 @@ from ._phase import PhaseEstimate as PhaseEstimate
 from ._phase import crop_size as crop_size
 from ._phase import estimate_phase as estimate_phase
 from ._phase import with_band_window as with_band_window
+from ._refine import REFINE_STATUS as REFINE_STATUS
 from ._refine import RefineResult as RefineResult
+from ._refine import RefineStatus as RefineStatus
 from ._refine import refine as refine
 from ._refine import refine_batch as refine_batch
 from ._relative import relative_pose as relative_pose
