@@ -152,11 +152,11 @@ def main(argv=None) -> None:
           f"{time.perf_counter() - t:.1f} s)")
 
     t = time.perf_counter()
-    markers = hpjax.detect(frames[0], PERIOD)
+    markers = hpjax.detect(frames[0], period=PERIOD)
     t_first = time.perf_counter() - t
     assert sorted(m.id for m in markers if m.ok) == sorted(IDS), markers
     n_det = max(1, min(args.detect_frames, args.frames - 1))
-    t_det = _timed(lambda: [hpjax.detect(f, PERIOD) for f in frames[1 : 1 + n_det]], 1)[0]
+    t_det = _timed(lambda: [hpjax.detect(f, period=PERIOD) for f in frames[1 : 1 + n_det]], 1)[0]
     t_det /= n_det
     print(f"detect: {t_det:.2f} s/frame = {1 / t_det:.3f} frames/s (first call {t_first:.1f} s, "
           f"compilation included; mean of {n_det} frame(s))")

@@ -413,7 +413,7 @@ def test_detect_holds_one_frame_at_a_time(capsys, scene, tmp_path, monkeypatch):
         write_image(folder / f"f{k}.png", np.full((40, 50), 100 + k, np.uint16))
     seen = []
 
-    def fake_detect(image, period, **kwargs):
+    def fake_detect(image, *, period, **kwargs):
         gc.collect()
         assert all(ref() is None for ref in seen), "an earlier frame is still in memory"
         seen.append(weakref.ref(image))

@@ -57,7 +57,7 @@ def sequence():
         pose = Pose(jnp.asarray(t[:, 0] - ox), jnp.asarray(t[:, 1] - oy), jnp.asarray(t[:, 2]))
         frames[:, oy : oy + CROP, ox : ox + CROP] += np.asarray(
             render_image(HPCode(33, PERIOD, marker_id), pose, cam))
-    markers = detect(frames[0], PERIOD, snapshot=S)
+    markers = detect(frames[0], period=PERIOD, snapshot=S)
     assert [m.id for m in markers] == list(IDS) and all(m.ok for m in markers)
     return frames, truth, markers
 
@@ -355,7 +355,7 @@ def test_100_frames_compile_once_and_scan_equals_loop():
             ox, oy = x0 - CROP // 2 + shifts[t, c, 0], y0 - CROP // 2 + shifts[t, c, 1]
             frames[t, oy : oy + CROP, ox : ox + CROP] += crops[c][p]
             truth[c][t] = (ox + CROP / 2 + frac[p, 0], oy + CROP / 2 + frac[p, 1], th + 1e-3 * p)
-    markers = detect(frames[0], PERIOD, snapshot=S)
+    markers = detect(frames[0], period=PERIOD, snapshot=S)
     assert [m.id for m in markers] == list(IDS)
 
     tracker = Tracker(markers, SHAPE, snapshot=S)

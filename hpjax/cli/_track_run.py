@@ -373,7 +373,7 @@ class TrackingRun:
     def _seed(self, frame: Frame) -> list[dict] | None:
         """Detect on a frame; on success set the tracker and return the rows, else None."""
         s = self.settings
-        markers = detect(frame.image, s["period"], n_modules=s["n_modules"],
+        markers = detect(frame.image, period=s["period"], n_modules=s["n_modules"],
                          polarity=s["polarity"], snapshot=s["snapshot"])
         ok = [m for m in markers if m.ok]
         if not ok:

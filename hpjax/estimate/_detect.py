@@ -107,8 +107,8 @@ def _pad_batch(n: int) -> int:
 
 def detect(
     image,
-    period: float,
     *,
+    period: float,
     n_modules: int | None = None,
     polarity: str | None = None,
     snapshot: int | None = None,

@@ -170,7 +170,7 @@ class Tracker:
         if frame.ndim != 2:
             raise ValueError(f"first_frame must be a 2-D (rows, cols) image, got shape "
                              f"{frame.shape}")
-        markers = detect(frame, period, n_modules=n_modules, snapshot=snapshot, config=config)
+        markers = detect(frame, period=period, n_modules=n_modules, snapshot=snapshot, config=config)
         if not any(m.ok for m in markers):
             raise ValueError("no HP code could be measured in the first frame")
         return cls(markers, frame.shape, n_modules=n_modules, snapshot=snapshot, config=config,
@@ -295,7 +295,7 @@ class Tracker:
         """``base`` with its lost/empty slots (as of ``current``) re-seeded from a detection."""
         self.redetections += 1
         spec = self.spec
-        found = [m for m in detect(image, self.period, n_modules=spec.n_modules,
+        found = [m for m in detect(image, period=self.period, n_modules=spec.n_modules,
                                    snapshot=spec.snapshot, config=spec.config)
                  if m.ok and m.n_modules == spec.n_modules]
         status = np.asarray(current.status)
