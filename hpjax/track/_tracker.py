@@ -170,7 +170,8 @@ class Tracker:
         if frame.ndim != 2:
             raise ValueError(f"first_frame must be a 2-D (rows, cols) image, got shape "
                              f"{frame.shape}")
-        markers = detect(frame, period=period, n_modules=n_modules, snapshot=snapshot, config=config)
+        markers = detect(frame, period=period, n_modules=n_modules, snapshot=snapshot,
+                         config=config)
         if not any(m.ok for m in markers):
             raise ValueError("no HP code could be measured in the first frame")
         return cls(markers, frame.shape, n_modules=n_modules, snapshot=snapshot, config=config,
