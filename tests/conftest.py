@@ -5,8 +5,14 @@ jaxtyping shape annotations checked at run time (beartype) for every hpjax modul
 """
 
 import os
+import shutil
+import tempfile
 
 os.environ.setdefault("XLA_FLAGS", "")
+# the hpjax command's persistent compilation cache in a folder of this run only (shared by the
+# command's subprocesses and the xdist workers, which inherit the variable), never the user's
+_OWN_CACHE = "HPJAX_CACHE_DIR" not in os.environ
+os.environ.setdefault("HPJAX_CACHE_DIR", tempfile.mkdtemp(prefix="hpjax-test-cache-"))
 os.environ.setdefault("MPLBACKEND", "Agg")
 
 import jax  # noqa: E402
@@ -33,3 +39,9 @@ def data_dir() -> Path:
     if not DATA_DIR.is_dir():
         pytest.skip(f"real-image folder {DATA_DIR} is absent")
     return DATA_DIR
+
+
+def pytest_unconfigure(config):
+    """Remove this run's compilation-cache folder (in the process that made it)."""
+    if _OWN_CACHE and not hasattr(config, "workerinput"):
+        shutil.rmtree(os.environ["HPJAX_CACHE_DIR"], ignore_errors=True)

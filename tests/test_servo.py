@@ -142,13 +142,17 @@ def test_code_leaving_the_field_of_view_is_flagged():
 
 @pytest.fixture(scope="module")
 def runs():
-    """Runs A, B every frame and A, B once (0.5 µm rms vibration), 70 frames, one compile."""
-    setup = servo.ServoSetup(n_frames=70)
+    """Runs A, B every frame and A, B once (0.5 µm rms vibration), 70 frames, one compile:
+    the quick assembly study's set-up and key, so that its test reuses the compiled loop."""
+    cfg = assembly.Config.quick()
+    assert (cfg.initial_errors, cfg.n_frames) == ((RUN_A, RUN_B), 70)
+    setup = cfg.setup()
     before = _loop._TRACES[0]
     with warnings.catch_warnings():
         warnings.simplefilter("error", servo.ServoWarning)
-        trace = servo.simulate(setup, [RUN_A, RUN_B, RUN_A, RUN_B],
-                               every_frame=[True, True, False, False], key=1)
+        trace = servo.simulate(setup, np.asarray([RUN_A, RUN_B, RUN_A, RUN_B], float),
+                               every_frame=np.array([True, True, False, False]),
+                               key=jax.random.key(cfg.seed))
     traced = _loop._TRACES[0] - before
     return setup, jax.tree.map(np.asarray, trace), traced
 
@@ -186,20 +190,22 @@ def test_loop_is_one_compiled_scan(runs):
 
 
 def test_gain_gradient_matches_finite_difference():
-    setup = servo.ServoSetup(n_frames=10, microscope=servo.Microscope(neighbours=False))
-    e0 = jnp.asarray([4.0, -3.0, 1e-3])
-    key = jax.random.key(2)
+    # the quick study's tuning runs (its compiled value-and-slope is shared with the study)
+    cfg = assembly.Config.quick()
+    setup = cfg.setup(cfg.tune_frames)
+    e0 = jnp.asarray(cfg.tune_error)
+    key = jax.random.key(cfg.seed + 1)
 
     def f(lg):
         return _tune._value_and_slope(setup, e0, jnp.asarray(True), key, jnp.asarray(lg),
-                                      servo.TOLERANCE)
+                                      tuple(float(t) for t in servo.TOLERANCE))
 
     lg = float(np.log(5.0))
     value, slope, (error, _) = f(lg)
     h = 0.03
     fd = (float(f(lg + h)[0]) - float(f(lg - h)[0])) / (2 * h)
     assert np.isfinite(float(slope)) and np.all(np.isfinite(np.asarray(error)))
-    assert float(slope) < 0  # a faster gain settles the 5 µm error sooner
+    assert float(slope) < 0  # a faster gain settles the 25 µm error sooner
     assert float(slope) == pytest.approx(fd, rel=0.1)
 
 
