@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import re
 import sys
 import time
@@ -135,24 +136,10 @@ def _frames(sources, bits):
 # -- measuring ---------------------------------------------------------------------------------
 
 
-def _image_noise(image) -> float:
-    """Read-noise std (DN) of an image, for a refinement camera."""
-    import numpy as np
-
-    import hpjax
-
-    estimate_noise = getattr(hpjax, "estimate_noise", None)
-    if estimate_noise is not None:
-        return float(estimate_noise(image))
-    from hpjax.estimate._finders import noise_to_range
-
-    img = np.asarray(image, np.float64)
-    lo, hi = np.percentile(img, [1, 99])
-    return float(noise_to_range(img) * (hi - lo))
-
-
 def _refine(image, markers, psf_sigma):
-    """``hpjax.refine`` with a camera whose read noise is estimated from the image itself."""
+    """``hpjax.refine`` with a camera whose noise (read noise, gain where measurable) is
+    estimated from the image itself (:func:`hpjax.estimate_noise`), plus the quantisation
+    noise (1/√12 DN) of an integer image."""
     import numpy as np
 
     import hpjax
@@ -161,10 +148,13 @@ def _refine(image, markers, psf_sigma):
     if not ok:
         return markers
     img = np.asarray(image, np.float64)
-    noise = _image_noise(img)
-    cam = hpjax.Camera(img.shape, pixel_size=ok[0].pixel_size, psf_sigma=psf_sigma,
-                       polarity=ok[0].polarity, read_noise=noise if noise > 0 else 1.0)
-    return hpjax.refine(img, markers, cam)
+    noise = hpjax.estimate_noise(img, markers, psf_sigma=psf_sigma)
+    read = noise.read_noise
+    if np.asarray(image).dtype.kind in "iub":  # integer DN: at least the quantisation noise
+        read = math.hypot(read, 1 / math.sqrt(12))
+    camera = hpjax.Camera(img.shape, pixel_size=float(ok[0].pixel_size), psf_sigma=psf_sigma,
+                          polarity=ok[0].polarity, read_noise=read, gain=noise.gain)
+    return hpjax.refine(img, markers, camera)
 
 
 def _row(file: str, marker) -> dict:
