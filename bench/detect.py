@@ -12,7 +12,10 @@ same run, and prints the ratios detect / FFT, with a breakdown of the steady-sta
 the coarse finder search, snapshot extraction, the fine estimator (``hpjax.estimate_phase``) and ID
 decoding (each timed alone, best of ``--repeats``), and the whole call with the estimator
 replaced by its cached result ("detect outside estimate": the part that does not depend on
-``hpjax.estimate_phase``). No thresholds.
+``hpjax.estimate_phase``). It then times, as ratios to the same FFT, the same frame with
+Gaussian read noise of σ = 650 DN added (instead of the camera noise), and a 384×384 px 12-bit
+frame of one ``HPCode(33, 8.0)`` (background 1000 DN, contrast 2000 DN, σ_PSF = 1 px, read noise
+650 DN: a noisy small frame, the labelling search's worst case). No thresholds.
 """
 
 from __future__ import annotations
@@ -38,8 +41,9 @@ IDS = (0, 1)
 BACKGROUND, CONTRAST, GAIN, READ_NOISE, FULL_SCALE = 300.0, 1500.0, 2.0, 8.0, 4095
 
 
-def build_image(seed: int = 0):
-    """The noisy frame (float64, 12-bit integer values) and the render time (s)."""
+def build_image(seed: int = 0, noise: bool = True):
+    """The frame (float64; with ``noise``, shot + read noise and 12-bit rounding) and the
+    render time (s)."""
     f = lambda v: jnp.asarray(v, jnp.float32)
     camera = hpjax.Camera((CROP, CROP), pixel_size=f(1.0), psf_sigma=f(1.2),
                           background=f(0.0), contrast=f(CONTRAST))
@@ -51,9 +55,44 @@ def build_image(seed: int = 0):
         crop = np.asarray(hpjax.render_image(hpjax.HPCode(33, PERIOD, marker_id), local, camera))
         clean[oy : oy + CROP, ox : ox + CROP] += crop
     t_render = time.perf_counter() - t
+    if not noise:
+        return clean, t_render
     rng = np.random.default_rng(seed)
     noisy = clean + rng.standard_normal(SHAPE) * np.sqrt(READ_NOISE**2 + clean / GAIN)
     return np.clip(np.rint(noisy), 0, FULL_SCALE), t_render
+
+
+def build_small_noisy(seed: int = 0):
+    """The 384² noisy frame (12-bit values) and its truth (x, y, θ, ID)."""
+    camera = hpjax.Camera((384, 384), pixel_size=1.0, psf_sigma=1.0, background=1000.0,
+                          contrast=2000.0, read_noise=650.0, bits=12)
+    x, y, th, marker_id = 190.3, 185.7, 0.4, 77
+    img = hpjax.render_image(hpjax.HPCode(33, 8.0, marker_id), hpjax.Pose(x, y, th), camera,
+                             key=jax.random.key(seed))
+    return np.asarray(img), (x, y, th, marker_id)
+
+
+def noise_cases(t_fft: float, repeats: int) -> None:
+    """Steady-state detect / FFT on the noisy frames (best of ``repeats``), and their markers."""
+    clean, _ = build_image(seed=0, noise=False)
+    rng = np.random.default_rng(1)
+    read = np.clip(np.rint(clean + rng.normal(0.0, 650.0, SHAPE)), 0, FULL_SCALE)
+    small, truth = build_small_noisy()
+    cases = {"frame, read noise 650 DN": (read, PERIOD, dict(zip(IDS, TRUTH, strict=True))),
+             "384² frame, read noise 650": (small, 8.0, {truth[3]: truth[:3]})}
+    print(f"{'noisy frame':30} {'ms':>8} {'/fft':>8}  markers")
+    for name, (image, period, want) in cases.items():
+        detect = lambda img, period=period: hpjax.detect(img, period=period)
+        markers = detect(image)
+        t = min(timed(detect, image)[0] for _ in range(max(1, repeats)))
+        found = []
+        for m in markers:
+            line = f"{m.id} {m.status}"
+            if m.id in want:
+                line += f" ({float(m.pose.x) - want[m.id][0]:+.3f}, " \
+                        f"{float(m.pose.y) - want[m.id][1]:+.3f} px)"
+            found.append(line)
+        print(f"  {name:28} {t * 1e3:8.2f} {t / t_fft:8.1f}  {'; '.join(found)}")
 
 
 def breakdown(image, repeats: int) -> dict[str, float]:
@@ -131,6 +170,7 @@ def main(argv=None) -> None:
         print(line)
     if sorted(m.id for m in markers if m.ok) != sorted(IDS):
         print("  warning: not every code was measured")
+    noise_cases(t_fft, args.repeats)
 
 
 if __name__ == "__main__":

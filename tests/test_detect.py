@@ -310,3 +310,83 @@ def test_real_image_inversion_and_rotation_small(data_dir):
 @pytest.mark.parametrize("name", ["Image96.png", "code31.jpg"])
 def test_real_image_inversion_and_rotation_large(data_dir, name):
     _check_transformed(data_dir, name, [1, 2, 3])
+
+
+# -- noisy small frames: the vectorised finder search and the ID's error probability ---------
+
+
+def _noisy_frame(seed, size=384):
+    """12-bit frame, read noise 650 DN, contrast 2000 DN, N = 33, 8 px period, random pose
+    and ID (the noisy acceptance set)."""
+    import jax
+    rng = np.random.default_rng(1000 + seed)
+    marker_id = int(rng.integers(0, 2**9))
+    truth = Pose(size / 2 + rng.uniform(-30, 30), size / 2 + rng.uniform(-30, 30),
+                 rng.uniform(-np.pi, np.pi))
+    cam = Camera((size, size), pixel_size=1.0, psf_sigma=1.0, background=1000.0,
+                 contrast=2000.0, read_noise=650.0, bits=12)
+    img = render_image(HPCode(33, 8.0, marker_id), truth, cam, key=jax.random.key(seed))
+    return np.asarray(img), truth, marker_id
+
+
+def _noisy_set(seeds):
+    """Counts over noisy frames: located, ok with the right ID, ok with a wrong ID."""
+    located = right = wrong = 0
+    for seed in seeds:
+        img, truth, marker_id = _noisy_frame(seed)
+        markers = detect(img, period=8.0)
+        near = [m for m in markers if np.hypot(float(m.pose.x) - float(truth.x),
+                                               float(m.pose.y) - float(truth.y)) < 0.5]
+        located += bool(near)
+        right += any(m.ok and m.id == marker_id for m in near)
+        wrong += any(m.ok and m.id != marker_id for m in markers)
+    return located, right, wrong
+
+
+def test_noisy_small_frames():
+    """Every code located with no labelling search (the ring-model scan finds it), ok with
+    the right ID; the ID's error probability reported."""
+    from hpjax.estimate._finder_scan import Pyramid, scan_finders
+    from hpjax.estimate._finders import group_triples
+    img, truth, marker_id = _noisy_frame(0)
+    (code,) = group_triples(scan_finders(Pyramid.of(img)))
+    assert code.n_modules == 33 and abs(code.module - 4.0) < 0.2
+    assert abs(code.x - float(truth.x)) < 1.0 and abs(code.y - float(truth.y)) < 1.0
+    assert abs(_angle_diff(code.theta, float(truth.theta))) < 0.03
+    (m,) = detect(img, period=8.0)
+    assert m.ok and m.id == marker_id and 0 <= m.quality["id_error_probability"] < 1e-2
+    assert 100 < m.quality["module_noise"] < 250  # ≈ 650 DN / 4 px over a 4 px module
+    assert _noisy_set(range(1, 7)) == (6, 6, 0)
+
+
+@pytest.mark.slow
+def test_noisy_small_frames_acceptance():
+    """1000 noisy frames: every code located, ≥ 98 % ok with the right ID, no wrong ID ok."""
+    n = 1000
+    located, right, wrong = _noisy_set(range(n))
+    assert located == n and right >= 0.98 * n and wrong == 0
+
+
+def test_an_unreadable_id_bit_gives_id_uncertain():
+    """An ID bit painted midway between a dot and a gap: the pose is measured, the status is
+    id-uncertain with an error probability near ½; the clean code reads ok."""
+    code = HPCode(33, 8.0, marker_id=0)
+    truth = Pose(256.3, 250.8, 0.0)
+    cam = dict(background=1000.0, contrast=2000.0, read_noise=100.0, bits=12)
+    import jax
+    img = np.array(render_image(code, truth, Camera((512, 512), pixel_size=1.0,
+                                                    psf_sigma=1.0, **cam),
+                                key=jax.random.key(1)))
+    (m,) = detect(img, period=8.0)
+    assert m.ok and m.id == 0 and m.quality["id_error_probability"] < 1e-6
+    col = 33 - 9  # bit 0, in row 0: a dot (ID 0); module centre in image px (θ = 0)
+    cx, cy = 256.3 + (col - 16) * 4.0, 250.8 - 16 * 4.0
+    from hpjax.estimate._decode import module_levels
+    lv = module_levels(img, 33, 256.3, 250.8, 0.0, 4.0, extent=1.0)
+    dot, gap = lv[0, col], lv[0, col - 1]  # the module's level → midway: scale the dot
+    r0, c0 = int(round(cy - 3)), int(round(cx - 3))  # the module and its blur
+    img[r0 : r0 + 6, c0 : c0 + 6] = 1000.0 + (img[r0 : r0 + 6, c0 : c0 + 6] - 1000.0) * (
+        (0.5 * (dot + gap) - 1000.0) / (dot - 1000.0))
+    (m,) = detect(img, period=8.0)
+    assert m.status == "id-uncertain" and m.quality["id_error_probability"] > 0.05
+    assert abs(float(m.pose.x) - 256.3) < 0.05 and abs(float(m.pose.y) - 250.8) < 0.05

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import warnings
+import dataclasses
 
 import numpy as np
 
@@ -94,46 +94,141 @@ def read_grid(levels: np.ndarray, n_modules: int, polarity: str):
     return levels > mid, np.abs(levels - mid) / half
 
 
-def decode(image, n_modules, x, y, theta, module_px, polarity):
-    """ID, ID confidence and layout match of a code at a measured pose.
+ID_ERROR_THRESHOLD = 1e-2
+"""Largest probability that a decoded ID is wrong for a marker to keep status "ok" (above it:
+"id-uncertain", the pose still reported)."""
+OUTLIER_SIGMAS = 6.0
+"""An ID bit whose level lies between the dot and the gap model, beyond this many σ of both, is
+unreadable (probability ½ of either value)."""
 
-    Each ID bit is compared with a local threshold, midway between its neighbouring dots (row
-    2) and gaps (rows 0–1), so illumination gradients do not flip bits.
 
-    Returns ``(marker_id, id_confidence, layout_match)``: the ID (a missing dot means 1), the
-    smallest margin of an ID bit (0…1; ≥ 0.5 is clear), and the fraction of modules, ID bits
-    excluded, that agree with the layout. ``(-1, 0.0, 0.0)`` when the grid cannot be read.
+@dataclasses.dataclass(frozen=True)
+class IdReading:
+    """The ID read at a measured pose.
+
+    marker_id : the ID (a removed dot means 1); −1 when the grid cannot be read.
+    error_probability : probability that the ID is wrong, from each bit's likelihood ratio
+        between a present dot (the dots' level there) and a removed one (the gaps' level),
+        with the Gaussian noise of the code's own module levels.
+    confidence : smallest margin of an ID bit from its threshold, in half-contrasts (0…1).
+    layout_match : fraction of modules, ID bits excluded, that agree with the layout.
+    noise : rms std of one whole-module level (DN) of the code's gaps and dots.
     """
-    levels = module_levels(image, n_modules, x, y, theta, module_px)
+
+    marker_id: int
+    error_probability: float
+    confidence: float
+    layout_match: float
+    noise: float
+
+
+def _module_noise(levels: np.ndarray, n_modules: int) -> tuple[float, float]:
+    """Stds (DN) of one whole-module level of a gap and of a dot, from the code's own modules
+    (N×N levels): each gap of odd row and column against the mean of its 4 neighbouring gaps,
+    each lattice dot against its 4 nearest dots (robust: MAD; finders and ID row excluded)."""
+    known = np.ones((n_modules, n_modules), bool)
+    for r0, c0 in ((0, 0), (0, n_modules - 8), (n_modules - 8, 0)):
+        known[r0 : r0 + 8, c0 : c0 + 8] = False  # finders and their quiet borders
+    known[:2] = False  # the ID row and its gaps
+
+    def spread(r, c, step):
+        inner = (r >= step) & (r < n_modules - step) & (c >= step) & (c < n_modules - step)
+        r, c = r[inner], c[inner]
+        ok = (known[r, c] & known[r - step, c] & known[r + step, c] & known[r, c - step]
+              & known[r, c + step])
+        r, c = r[ok], c[ok]
+        e = levels[r, c] - (levels[r - step, c] + levels[r + step, c] + levels[r, c - step]
+                            + levels[r, c + step]) / 4
+        e = e[np.isfinite(e)]
+        if len(e) < 8:
+            return np.nan
+        return float(1.4826 * np.median(np.abs(e - np.median(e))) / np.sqrt(1.25))
+
+    rows, cols = np.indices((n_modules, n_modules))
+    odd = (rows % 2 == 1) & (cols % 2 == 1)
+    even = (rows % 2 == 0) & (cols % 2 == 0)
+    return spread(rows[odd], cols[odd], 1), spread(rows[even], cols[even], 2)
+
+
+def _plane_at(levels, rows, cols, at_cols):
+    """A plane a + b·row + c·col fitted to ``levels[rows, cols]`` (twice: the second time
+    without the residuals beyond 3 robust σ), evaluated at row 0 of ``at_cols``; and the
+    number of levels used. NaN where too few levels are finite."""
+    v = levels[rows, cols]
+    ok = np.isfinite(v)
+    design = np.stack([np.ones(len(v)), rows, cols], axis=1).astype(float)
+    for _ in range(2):
+        if ok.sum() < 6:
+            return np.full(len(at_cols), np.nan), 0
+        coef = np.linalg.lstsq(design[ok], v[ok], rcond=None)[0]
+        res = np.where(ok, v - design @ coef, np.nan)
+        mad = 1.4826 * np.nanmedian(np.abs(res - np.nanmedian(res)))
+        ok = ok & (np.abs(np.nan_to_num(res, nan=np.inf)) <= 3 * mad + 1e-12)
+    return coef[0] + coef[2] * np.asarray(at_cols, float), int(ok.sum())
+
+
+def read_id(image, n_modules, x, y, theta, module_px, polarity) -> IdReading:
+    """ID, its error probability, confidence and layout match of a code at a measured pose
+    (module levels averaged over whole modules).
+
+    Each ID bit (row 0) is compared with two references at its place: planes fitted to the
+    ID side's dots (rows 2 and 4) and gaps (rows 0–1), so illumination gradients do not flip
+    bits; the bit is the likelier of the two Gaussian models (noise from the code's own gaps
+    and dots, the planes' own variance included).
+    """
+    # whole modules: a dot's neighbours are gaps, so the whole module holds its signal (≈ 1.4×
+    # the SNR of the central 70 %)
+    levels = module_levels(image, n_modules, x, y, theta, module_px, extent=1.0)
     grid, _ = read_grid(levels, n_modules, polarity)
     if grid is None:
-        return -1, 0.0, 0.0
-    # the ID bits and their references are averaged over whole modules: their neighbours are
-    # gaps, so the whole module holds the dot's signal (≈ 1.4× the SNR of the central 70 %)
-    levels = module_levels(image, n_modules, x, y, theta, module_px, extent=1.0, rows=3)
+        return IdReading(-1, 1.0, 0.0, 0.0, np.nan)
     if polarity == "dark":
         levels = -levels
     cols = np.asarray(id_bit_columns(n_modules), dtype=int).reshape(-1)
-    # per bit (vectorised): its neighbouring dots in row 2 and gaps in rows 0–1
-    dots = levels[2][cols[:, None] + np.array([-2, 0, 2])]
-    gaps = np.concatenate([levels[1][cols[:, None] + np.array([-1, 0, 1])],
-                           levels[0][cols[:, None] + np.array([-1, 1])]], axis=1)
-    if np.isfinite(dots).all() and np.isfinite(gaps).all():  # median: faster than nanmedian
-        dot, gap = np.median(dots, axis=1), np.median(gaps, axis=1)
-    else:
-        with np.errstate(invalid="ignore"), warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN neighbours: NaN
-            dot, gap = np.nanmedian(dots, axis=1), np.nanmedian(gaps, axis=1)
+    # references at each bit: planes through the ID side's dots (rows 2–4) and gaps (rows
+    # 0–1), fitted robustly (illumination gradients; a few references' noise, not 3 or 5)
+    span = np.arange(8, n_modules - 8)
+    r_dot, c_dot = np.meshgrid([2, 4], span[span % 2 == 0], indexing="ij")
+    gap_cells = [(0, c) for c in span if c % 2] + [(1, c) for c in span]
+    r_gap, c_gap = np.array(gap_cells).T
+    dot, n_dot = _plane_at(levels, r_dot.ravel(), c_dot.ravel(), cols)
+    gap, n_gap = _plane_at(levels, r_gap, c_gap, cols)
     half = 0.5 * (dot - gap)
     mid = 0.5 * (dot + gap)
     value = levels[0][cols]
-    bits = (value < mid).tolist()
+    # a floor of 5 % of the contrast: the models' own error (blur, spill of neighbouring dots)
+    contrast = float(np.nanmedian(2 * half)) if len(cols) else 0.0
+    floor = max(0.05 * contrast, 1e-12) if contrast > 0 else np.inf
+    s_gap, s_dot = (max(v, floor) if np.isfinite(v) else np.inf
+                    for v in _module_noise(levels, n_modules))
+    var_dot = s_dot**2 * (1 + 3.0 / max(n_dot, 1))  # a plane's value: ≈ 3/n of one level's
+    var_gap = s_gap**2 * (1 + 3.0 / max(n_gap, 1))
+    sigma = float(np.sqrt(0.5 * (s_gap**2 + s_dot**2)))
     with np.errstate(invalid="ignore", divide="ignore"):
+        # log-likelihood ratio removed : present (a bit of 1 : 0)
+        llr = (0.5 * ((value - dot) ** 2 / var_dot - (value - gap) ** 2 / var_gap)
+               + 0.5 * np.log(var_dot / var_gap))
+        # a level between the models and beyond OUTLIER_SIGMAS of both (damage, dust) fits
+        # neither: unreadable (beyond the gaps' side or the dots' it is clearly read)
+        between = ((value - gap > OUTLIER_SIGMAS * np.sqrt(var_gap))
+                   & (dot - value > OUTLIER_SIGMAS * np.sqrt(var_dot)))
+        llr = np.where(np.isfinite(llr) & (half > 0) & ~between, llr, 0.0)
         margins = np.where(half > 0, np.abs(value - mid) / np.where(half > 0, half, 1.0), 0.0)
+    bits = (llr > 0).tolist()
+    # P(ID wrong) = 1 − Π_b P(bit b right), P(bit right) = sigmoid(|LLR|)
+    log_right = -np.logaddexp(0.0, -np.abs(llr)).sum()
+    error = float(-np.expm1(log_right))
     marker_id = int(sum(int(b) << i for i, b in enumerate(bits)))
     confidence = float(np.clip(np.min(margins), 0, 1)) if len(cols) else 1.0
     expected = HPCode(n_modules, 1.0, marker_id).modules
     known = np.ones_like(expected)
     known[0, cols] = False
     match = float(np.mean(grid[known] == expected[known]))
-    return marker_id, confidence, match
+    return IdReading(marker_id, error, confidence, match, float(sigma))
+
+
+def decode(image, n_modules, x, y, theta, module_px, polarity):
+    """``(marker_id, id_confidence, layout_match)`` of :func:`read_id` (``(-1, 0.0, 0.0)`` when
+    the grid cannot be read)."""
+    r = read_id(image, n_modules, x, y, theta, module_px, polarity)
+    return r.marker_id, r.confidence, r.layout_match

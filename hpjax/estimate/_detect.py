@@ -10,7 +10,8 @@ import numpy as np
 
 from .._pose import Pose
 from ..layout import FINDER_SIZE
-from ._decode import decode
+from ._decode import ID_ERROR_THRESHOLD, read_id
+from ._finder_scan import Pyramid, scan_finders
 from ._finders import (
     CoarseCode,
     coarse_codes_reduced,
@@ -29,6 +30,9 @@ rotated side."""
 REDUCTIONS = (3, 2)  # point-sampling factors of the fast finder search, tried in turn
 MIN_REDUCED_SIDE = 384  # px: smallest reduced image side worth a reduced search
 MIN_SAMPLES_PER_MODULE = 2.25  # reduced px per module for a trusted reduced search
+NOISY_RANGE = 0.03
+"""Level-1 noise / intensity range (≈ half the full image's for white noise) from which the
+vectorised ring-model search (:func:`scan_finders`) runs before the labelling search."""
 
 
 class _NonFinite(Exception):
@@ -138,8 +142,11 @@ def detect(
 
     Returns
     -------
-    Markers sorted by ID then position. A code too close to the border to measure is reported
-    with status "border" and its coarse pose; a failed fine estimate keeps its status name.
+    Markers sorted by ID then position. Status "ok": pose measured and ID read with a
+    probability of being wrong (``quality["id_error_probability"]``, from the module levels'
+    likelihood) of at most ``ID_ERROR_THRESHOLD`` (1e-2); "id-uncertain" above it (pose
+    measured, ID likeliest). A code too close to the border to measure is reported with
+    status "border" and its coarse pose; a failed fine estimate keeps its status name.
     Never raises for image content; ``ValueError`` for an invalid image or period.
     """
     img = as_gray_image(image)
@@ -179,7 +186,7 @@ def detect(
             markers = _markers(img, coarse, *args, check_finite=True)
         except _NonFinite:
             break
-        if any(m.ok for m in markers):
+        if any(m.ok or m.status == "id-uncertain" for m in markers):
             return markers
 
     finite = np.isfinite(img)
@@ -190,6 +197,13 @@ def detect(
     if float(np.ptp(img)) == 0.0:
         return []
 
+    if not options:  # noisy images: the vectorised ring-model search first
+        pyramid = Pyramid.of(img)
+        if pyramid.noise_to_range >= NOISY_RANGE:
+            coarse = group_triples(scan_finders(pyramid, polarity), n_modules=n_modules)
+            markers = _markers(img, coarse, *args) if coarse else []
+            if markers:
+                return markers
     finders = find_finders(img, polarity=polarity, **options)
     coarse = group_triples(finders, n_modules=n_modules)
     if not coarse and "smoothing" not in options and noise_to_range(img) >= 0.02:
@@ -241,21 +255,21 @@ def _markers(img, coarse, period, n_modules, snapshot, config, min_layout_match,
             continue
         n = code.n_modules
         lam = res["pixel_period"]
-        marker_id, conf, match = decode(img, n, res["x"], res["y"], res["theta"], lam / 2,
-                                        code.polarity)
-        if match < min_layout_match:
+        reading = read_id(img, n, res["x"], res["y"], res["theta"], lam / 2, code.polarity)
+        if reading.layout_match < min_layout_match:
             continue
         quality = {k: res[k] for k in _QUALITY}
-        quality.update(id_confidence=conf, layout_match=match, snapshot=res["snapshot"])
+        quality.update(_id_quality(reading), snapshot=res["snapshot"])
         markers.append(
             Marker(
-                id=marker_id,
+                id=reading.marker_id,
                 pose=Pose(res["x"], res["y"], res["theta"]),
                 pixel_size=period / lam,
                 n_modules=n,
                 polarity=code.polarity,
                 period=float(period),
-                status="ok",
+                status="ok" if reading.error_probability <= ID_ERROR_THRESHOLD
+                else "id-uncertain",
                 quality=quality,
             )
         )
@@ -329,20 +343,26 @@ def _flatten(result) -> dict:
 
 def _coarse_marker(img, code: CoarseCode, period, status, min_layout_match):
     """A marker with the coarse pose only (measurement failed or impossible)."""
-    marker_id, conf, match = decode(img, code.n_modules, code.x, code.y, code.theta,
-                                    code.module, code.polarity)
-    if status != "border" and match < min_layout_match:
+    reading = read_id(img, code.n_modules, code.x, code.y, code.theta, code.module,
+                      code.polarity)
+    if status != "border" and reading.layout_match < min_layout_match:
         return []
     return [
         Marker(
-            id=marker_id,
+            id=reading.marker_id,
             pose=Pose(code.x, code.y, code.theta),
             pixel_size=period / code.pixel_period,
             n_modules=code.n_modules,
             polarity=code.polarity,
             period=float(period),
             status=status,
-            quality={"id_confidence": conf, "layout_match": match,
-                     "pixel_period": code.pixel_period},
+            quality={**_id_quality(reading), "pixel_period": code.pixel_period},
         )
     ]
+
+
+def _id_quality(reading) -> dict:
+    """The ID reading's figures of a marker's quality."""
+    return {"id_confidence": reading.confidence, "id_error_probability":
+            reading.error_probability, "layout_match": reading.layout_match,
+            "module_noise": reading.noise}
