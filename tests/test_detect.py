@@ -390,3 +390,33 @@ def test_an_unreadable_id_bit_gives_id_uncertain():
     (m,) = detect(img, period=8.0)
     assert m.status == "id-uncertain" and m.quality["id_error_probability"] > 0.05
     assert abs(float(m.pose.x) - 256.3) < 0.05 and abs(float(m.pose.y) - 250.8) < 0.05
+
+
+@pytest.mark.parametrize("defect", ["dead", "hot", "nan"])
+def test_pixel_defects_keep_the_code(defect):
+    """0.3 % dead (0) or hot (4095 DN) pixels, or 1 % NaN pixels, over a noise-free 512²
+    frame: the code measured within 2e-3 px (measured ≈ 5e-4 px)."""
+    truth = Pose(256.3, 250.8, 0.35)
+    img = _scene(HPCode(33, 8.0, 5), truth, background=1000.0, contrast=2000.0)
+    rng = np.random.default_rng(0)
+    fraction, value = {"dead": (0.003, 0.0), "hot": (0.003, 4095.0), "nan": (0.01, np.nan)}[defect]
+    img.ravel()[rng.choice(img.size, int(fraction * img.size), replace=False)] = value
+    (m,) = detect(img, period=8.0)
+    assert m.ok and m.id == 5
+    assert abs(float(m.pose.x) - 256.3) < 2e-3 and abs(float(m.pose.y) - 250.8) < 2e-3
+
+
+def test_repair_pixels_leaves_a_clean_image_alone():
+    img = _scene(HPCode(33, 8.0, 5), Pose(256.3, 250.8, 0.35), background=1000.0,
+                 contrast=2000.0)
+    assert _detect.repair_pixels(img) is img
+    bad = img.copy()
+    bad[100, 200] = 0.0
+    bad[300:303, 300:303] = np.nan
+    fixed = _detect.repair_pixels(bad, ~np.isfinite(bad))
+    assert np.isfinite(fixed).all()
+    assert abs(fixed[100, 200] - img[100, 200]) < 0.1 * np.ptp(img)
+    mask = np.ones(img.shape, bool)
+    mask[100, 200] = False
+    mask[300:303, 300:303] = False
+    assert np.array_equal(fixed[mask], img[mask])

@@ -4,14 +4,16 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 
 import jax.numpy as jnp
 import numpy as np
+from scipy import ndimage
 
 from .._pose import Pose
 from ..layout import FINDER_SIZE
 from ._decode import ID_ERROR_THRESHOLD, read_id
-from ._finder_scan import Pyramid, scan_finders
+from ._finder_scan import Pyramid, noise_sigma, scan_finders
 from ._finders import (
     CoarseCode,
     coarse_codes_reduced,
@@ -100,6 +102,40 @@ def _inside(image_shape, code: CoarseCode, margin_modules: float = 1.0) -> bool:
         if not (0 <= x <= cols - 1 and 0 <= y <= rows - 1):
             return False
     return True
+
+
+def repair_pixels(img: np.ndarray, bad: np.ndarray | None = None) -> np.ndarray:
+    """The image with its defective pixels replaced by the median of their good 8 neighbours
+    (clusters filled from their edges inwards): the ``bad`` ones (e.g. non-finite) and the
+    impulses, pixels beyond the range of their 8 neighbours by more than a quarter of the
+    1–99 % intensity range and 8σ of the pixel noise (dead and hot pixels; a blurred image's
+    own extrema never stand out so). Returns ``img`` itself when none is found."""
+    footprint = np.ones((3, 3), bool)
+    footprint[1, 1] = False
+    if bad is not None and bad.any():  # the impulse test on finite values
+        img = np.where(bad, np.median(img[~bad]) if (~bad).any() else 0.0, img)
+    lo, hi = np.percentile(img[::4, ::4], [1, 99])
+    step = max(0.25 * (hi - lo), 8.0 * noise_sigma(img[::2, ::2]))
+    low = ndimage.minimum_filter(img, footprint=footprint, mode="nearest")
+    bad = (img < low - step) if bad is None else bad | (img < low - step)
+    del low
+    bad |= img > ndimage.maximum_filter(img, footprint=footprint, mode="nearest") + step
+    if not bad.any():
+        return img
+    out = np.where(bad, np.nan, img)
+    rows, cols = img.shape
+    padded = np.full((rows + 2, cols + 2), np.nan)
+    for _ in range(16):  # clusters: filled from their edges inwards
+        r, c = np.nonzero(np.isnan(out))
+        if not len(r):
+            break
+        padded[1:-1, 1:-1] = out
+        nb = np.stack([padded[r + 1 + dr, c + 1 + dc] for dr in (-1, 0, 1) for dc in (-1, 0, 1)
+                       if dr or dc], axis=1)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN neighbours: next pass
+            out[r, c] = np.nanmedian(nb, axis=1)
+    return np.where(np.isnan(out), np.nanmedian(out), out)
 
 
 def _pad_batch(n: int) -> int:
@@ -196,6 +232,7 @@ def detect(
         img = np.where(finite, img, np.median(img[finite]))
     if float(np.ptp(img)) == 0.0:
         return []
+    img = repair_pixels(img, ~finite)
 
     if not options:  # noisy images: the vectorised ring-model search first
         pyramid = Pyramid.of(img)
