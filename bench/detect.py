@@ -119,17 +119,18 @@ def breakdown(image, repeats: int) -> dict[str, float]:
     t_coarse = best(coarse)
     t_snap = best(lambda: [d.extract_snapshot(image, c.x, c.y, size) for c in codes])
     t_measure = best(lambda: d._measure(image, codes, None, config))
-    t_decode = best(lambda: [d.decode(image, c.n_modules, r["x"], r["y"], r["theta"],
-                                      r["pixel_period"] / 2, c.polarity)
+    t_decode = best(lambda: [d.read_id(image, c.n_modules, r["x"], r["y"], r["theta"],
+                                       r["pixel_period"] / 2, c.polarity)
                              for c, r in zip(codes, results, strict=True)])
     # the whole detect call with the estimator replaced by its (cached) result: everything
     # that lies outside hpjax.estimate_phase
-    real, cache = d.estimate, []
-    d.estimate = lambda *a, **k: cache[0] if cache else cache.append(real(*a, **k)) or cache[0]
+    real, cache = d.estimate_phase, []
+    d.estimate_phase = (lambda *a, **k: cache[0] if cache
+                        else cache.append(real(*a, **k)) or cache[0])
     try:
         t_outside = best(lambda: hpjax.detect(image, period=PERIOD))
     finally:
-        d.estimate = real
+        d.estimate_phase = real
     return {"coarse finder search": t_coarse, "snapshot extraction": t_snap,
             "fine estimate": t_measure - t_snap, "ID decoding": t_decode,
             "detect outside estimate": t_outside}

@@ -59,19 +59,20 @@ def test_ideal_images_few_poses():
 
 def _noisy_sweep(n, seed, with_refine):
     """Std of the detect (and refine) errors over the CRLB, the count of images whose code was
-    measured (an ok marker within 1 px of the truth) and the count of those with a wrong ID
-    (at σ = 650 DN and 4 px modules an ID bit has an SNR of only ≈ 4)."""
+    measured (a marker within 1 px of the truth, its pose measured: ok or id-uncertain) and the
+    count of those with a wrong ID reported ok (at σ = 650 DN and 4 px modules an ID bit has
+    an SNR of only ≈ 4: such IDs are id-uncertain)."""
     code = HPCode(33, 8.0, 5)
     cam = Camera((512, 512), pixel_size=1.0, psf_sigma=1.0, background=1000.0,
                  contrast=2000.0, read_noise=650.0, bits=12)
     errs, errs_refined, bounds, wrong_id = [], [], [], 0
     for i, t in enumerate(_poses(n, seed)):
         img = np.asarray(render_image(code, t, cam, key=jax.random.key(seed * 10000 + i)))
-        near = [m for m in detect(img, period=8.0) if m.status == "ok"
+        near = [m for m in detect(img, period=8.0) if m.status in ("ok", "id-uncertain")
                 and np.hypot(float(m.pose.x) - float(t.x), float(m.pose.y) - float(t.y)) < 1.0]
         if len(near) != 1:
             continue
-        wrong_id += near[0].id != 5
+        wrong_id += near[0].ok and near[0].id != 5  # an ID reported ok yet wrong
         errs.append(_err(near[0], t))
         bounds.append(np.asarray(crlb(code, t, cam).std[:3]))
         if with_refine:
