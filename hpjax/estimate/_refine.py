@@ -199,15 +199,21 @@ def _finite_pose(mk: Marker) -> bool:
     return bool(np.all(np.isfinite(vals))) and vals[3] > 0
 
 
-def _footprint_mask(rows, cols, r0, c0, mk: Marker, margin_px: float) -> np.ndarray:
-    """Crop pixels (rows×cols at offset r0, c0) within ``margin_px`` of marker ``mk``'s code
-    (its N·λ/2 square, whatever the layout)."""
+def _crop_code_coords(rows, cols, r0, c0, mk: Marker) -> tuple[np.ndarray, np.ndarray]:
+    """Code-frame coordinates (u, v) (physical units) of the pixel centres of a rows×cols crop
+    at offset (r0, c0): ``R(−θ)·(p − p₀)·s`` on the host, in float64."""
     yy, xx = np.mgrid[r0:r0 + rows, c0:c0 + cols].astype(float)
     s = float(mk.pixel_size)
     th = float(np.asarray(mk.pose.theta))
     dx, dy = xx - float(np.asarray(mk.pose.x)), yy - float(np.asarray(mk.pose.y))
-    u = (np.cos(th) * dx + np.sin(th) * dy) * s
-    v = (-np.sin(th) * dx + np.cos(th) * dy) * s
+    return (np.cos(th) * dx + np.sin(th) * dy) * s, (-np.sin(th) * dx + np.cos(th) * dy) * s
+
+
+def _footprint_mask(rows, cols, r0, c0, mk: Marker, margin_px: float) -> np.ndarray:
+    """Crop pixels (rows×cols at offset r0, c0) within ``margin_px`` of marker ``mk``'s code
+    (its N·λ/2 square, whatever the layout)."""
+    u, v = _crop_code_coords(rows, cols, r0, c0, mk)
+    s = float(mk.pixel_size)
     half = mk.n_modules * mk.period / 4 + margin_px * s
     return (np.abs(u) <= half) & (np.abs(v) <= half)
 
@@ -215,12 +221,8 @@ def _footprint_mask(rows, cols, r0, c0, mk: Marker, margin_px: float) -> np.ndar
 def _id_mask(rows, cols, r0, c0, mk: Marker, margin_px: float) -> np.ndarray:
     """Crop pixels near the ID-bit modules (used when the ID is unknown, ``id < 0``)."""
     code = HPCode(mk.n_modules, mk.period, 0)
-    yy, xx = np.mgrid[r0:r0 + rows, c0:c0 + cols].astype(float)
+    u, v = _crop_code_coords(rows, cols, r0, c0, mk)
     s = float(mk.pixel_size)
-    th = float(np.asarray(mk.pose.theta))
-    dx, dy = xx - float(np.asarray(mk.pose.x)), yy - float(np.asarray(mk.pose.y))
-    u = (np.cos(th) * dx + np.sin(th) * dy) * s
-    v = (-np.sin(th) * dx + np.cos(th) * dy) * s
     reach = code.module_size / 2 + margin_px * s
     out = np.zeros((rows, cols), bool)
     for bu, bv in code.id_bit_centres():
