@@ -86,6 +86,7 @@ def test_estimate_sharded_matches_estimate():
     np.testing.assert_allclose(one.pose.x, truth.x, atol=1e-3)
 
 
+@pytest.mark.slow  # two sizing runs, ≈ a minute on 2 cores
 def test_sizing_sharded_identical():
     """A tiny sizing config: 4 devices give exactly one device's numbers."""
     cfg = sizing.Config(periods=(5,), n_poses=6, n_crlb=1, n_refine=0, batch_size=2)

@@ -104,6 +104,7 @@ def methods_quick(tmp_path_factory):
     return _quick(tmp_path_factory, "methods")
 
 
+@pytest.mark.slow  # a minute or more on 2 cores: kept out of the default run
 def test_methods_quick_files(methods_quick):
     paths, rows = methods_quick
     assert [p.name for p in paths] == ["methods.csv", "methods.png"]
@@ -113,6 +114,7 @@ def test_methods_quick_files(methods_quick):
     assert all(np.isfinite(_f(r["measured_nm"])) for r in frames)
 
 
+@pytest.mark.slow  # a minute or more on 2 cores: kept out of the default run
 def test_methods_quick_resolution(methods_quick):
     """Phase resolves 50 nm (and 10 nm); finder edges and centroid do not resolve 10 nm."""
     _, rows = methods_quick
@@ -153,6 +155,7 @@ def noise_quick(tmp_path_factory):
     return _quick(tmp_path_factory, "noise")
 
 
+@pytest.mark.slow  # a minute or more on 2 cores: kept out of the default run
 def test_noise_quick(noise_quick):
     """Static std near Table I (12 frames: ±40 %), linearity within the published errors, 5 nm
     and 10 µrad steps resolved (one step of 8 frames each)."""
@@ -250,6 +253,7 @@ def test_sizing_full(tmp_path):
 
 
 # -- design optimisation notebook ------------------------------------------------------------
+@pytest.mark.slow  # a minute or more on 2 cores: kept out of the default run
 def test_design_notebook_quick():
     """The notebook runs in its reduced form (QUICK = True); both gradient optima agree with the
     brute-force grids within a grid step (the notebook asserts it; here from its results)."""
