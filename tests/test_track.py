@@ -329,7 +329,7 @@ def test_bad_input(sequence):
 
 @pytest.mark.slow  # 100 frames, and the scan's own compilation (≈ 30 s on a CPU)
 def test_100_frames_compile_once_and_scan_equals_loop():
-    """Issue 7: a script tracking 100 frames compiles the step once, and ``lax.scan`` over the
+    """A script tracking 100 frames compiles the step once, and ``lax.scan`` over the
     100-frame stack gives the loop's poses. Each code is rendered at 4 sub-pixel offsets and
     angles (one batched render), visited 0, 1, 2, 3, 2, 1, … (0.25 px steps), and pasted at a
     whole-pixel random walk (±1 px per step): at most 1.8 px per frame, below the 2.1 px jump
