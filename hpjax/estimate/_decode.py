@@ -153,18 +153,32 @@ def _module_noise(levels: np.ndarray, n_modules: int) -> tuple[float, float]:
 def _plane_at(levels, rows, cols, at_cols):
     """A plane a + b·row + c·col fitted to ``levels[rows, cols]`` (twice: the second time
     without the residuals beyond 3 robust σ), evaluated at row 0 of ``at_cols``; and the
-    number of levels used. NaN where too few levels are finite."""
+    number of levels used and the robust std of the levels about the plane. NaN where too few
+    levels are finite."""
     v = levels[rows, cols]
     ok = np.isfinite(v)
     design = np.stack([np.ones(len(v)), rows, cols], axis=1).astype(float)
     for _ in range(2):
         if ok.sum() < 6:
-            return np.full(len(at_cols), np.nan), 0
+            return np.full(len(at_cols), np.nan), 0, np.nan
         coef = np.linalg.lstsq(design[ok], v[ok], rcond=None)[0]
         res = np.where(ok, v - design @ coef, np.nan)
         mad = 1.4826 * np.nanmedian(np.abs(res - np.nanmedian(res)))
         ok = ok & (np.abs(np.nan_to_num(res, nan=np.inf)) <= 3 * mad + 1e-12)
-    return coef[0] + coef[2] * np.asarray(at_cols, float), int(ok.sum())
+    return coef[0] + coef[2] * np.asarray(at_cols, float), int(ok.sum()), float(mad)
+
+
+def _wide_references(n: int) -> tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]:
+    """(rows, cols) of reference dots and gaps for a small code: the ID side's (rows 0–6
+    between the top finders) and the first rows below the finders across the whole width
+    (dots of row 8, gaps of rows 7 and 9)."""
+    between = np.arange(8, n - 8)
+    dots = [(r, c) for r in (2, 4, 6) for c in between if c % 2 == 0]
+    dots += [(8, c) for c in range(0, n, 2)]
+    gaps = [(0, c) for c in between if c % 2] + [(1, c) for c in between]
+    gaps += [(7, c) for c in range(n)] + [(9, c) for c in range(1, n, 2)]
+    (rd, cd), (rg, cg) = np.array(dots).T, np.array(gaps).T
+    return (rd, cd), (rg, cg)
 
 
 def read_id(image, n_modules, x, y, theta, module_px, polarity) -> IdReading:
@@ -191,16 +205,24 @@ def read_id(image, n_modules, x, y, theta, module_px, polarity) -> IdReading:
     r_dot, c_dot = np.meshgrid([2, 4], span[span % 2 == 0], indexing="ij")
     gap_cells = [(0, c) for c in span if c % 2] + [(1, c) for c in span]
     r_gap, c_gap = np.array(gap_cells).T
-    dot, n_dot = _plane_at(levels, r_dot.ravel(), c_dot.ravel(), cols)
-    gap, n_gap = _plane_at(levels, r_gap, c_gap, cols)
+    dot, n_dot, e_dot = _plane_at(levels, r_dot.ravel(), c_dot.ravel(), cols)
+    gap, n_gap, e_gap = _plane_at(levels, r_gap, c_gap, cols)
+    if n_dot == 0 or n_gap == 0:  # a small code (N < 25): too few references beside its bits
+        (r_dot, c_dot), (r_gap, c_gap) = _wide_references(n_modules)
+        dot, n_dot, e_dot = _plane_at(levels, r_dot, c_dot, cols)
+        gap, n_gap, e_gap = _plane_at(levels, r_gap, c_gap, cols)
     half = 0.5 * (dot - gap)
     mid = 0.5 * (dot + gap)
     value = levels[0][cols]
     # a floor of 5 % of the contrast: the models' own error (blur, spill of neighbouring dots)
-    contrast = float(np.nanmedian(2 * half)) if len(cols) else 0.0
+    known = half[np.isfinite(half)]  # none where the reference planes fail (clipped codes)
+    contrast = float(np.median(2 * known)) if known.size else 0.0
     floor = max(0.05 * contrast, 1e-12) if contrast > 0 else np.inf
-    s_gap, s_dot = (max(v, floor) if np.isfinite(v) else np.inf
-                    for v in _module_noise(levels, n_modules))
+    # the module noise from the code's own lattice, else (small codes) from the references'
+    # scatter about their planes
+    s_gap, s_dot = (max(v if np.isfinite(v) else e, floor) if np.isfinite(v) or np.isfinite(e)
+                    else np.inf for v, e in zip(_module_noise(levels, n_modules), (e_gap, e_dot),
+                                                strict=True))
     var_dot = s_dot**2 * (1 + 3.0 / max(n_dot, 1))  # a plane's value: ≈ 3/n of one level's
     var_gap = s_gap**2 * (1 + 3.0 / max(n_gap, 1))
     sigma = float(np.sqrt(0.5 * (s_gap**2 + s_dot**2)))

@@ -72,7 +72,8 @@ def saturated_fraction(image, marker: Marker, level: float) -> float:
 
 def flag_saturated(image, markers: list[Marker], level: float | None = None) -> list[Marker]:
     """Markers with ``quality["saturated_fraction"]`` set and status "saturated" where more
-    than :data:`SATURATED_FRACTION` of the footprint is at full scale.
+    than :data:`SATURATED_FRACTION` of the footprint is at full scale (measured markers only:
+    "ok" or "id-uncertain"; clipping is then the first thing wrong).
 
     ``level`` : the full scale (DN); None: :func:`full_scale_level` of the image (nothing is
     flagged when it cannot be told).
@@ -82,7 +83,7 @@ def flag_saturated(image, markers: list[Marker], level: float | None = None) -> 
         return markers
     out = []
     for mk in markers:
-        if mk.status != STATUS_OK:
+        if mk.status not in (STATUS_OK, "id-uncertain"):  # no measured pose to judge
             out.append(mk)
             continue
         frac = saturated_fraction(image, mk, level)
