@@ -22,6 +22,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
 from .._pose import Pose, wrap_angle
+from .._status import status_index
 from ._phase import PhaseEstimate, _estimate_batch
 
 
@@ -40,7 +41,7 @@ class FrameStatus(eqx.Enumeration):
 
 
 FRAME_STATUS_NAMES: dict[int, str] = {
-    getattr(FrameStatus, name)._value.item(): name.replace("_", "-")
+    status_index(getattr(FrameStatus, name)): name.replace("_", "-")
     for name in ("ok", "estimate_failed", "jump", "out_of_frame", "signal_lost", "empty")
 }
 """Index of each :class:`FrameStatus` item → its name ("ok", "estimate-failed", …)."""
@@ -48,7 +49,7 @@ FRAME_STATUS_NAMES: dict[int, str] = {
 
 def status_code(item) -> int:
     """The ``int32`` index stored in results for a :class:`FrameStatus` item."""
-    return int(item._value)
+    return status_index(item)
 
 
 def first_failure(checks: Sequence[tuple[Bool[Array, "..."], object]]) -> Int[Array, "..."]:

@@ -8,6 +8,7 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from .._pose import Pose
+from .._status import status_index, status_names
 
 
 class EstimateStatus(eqx.Enumeration):
@@ -24,12 +25,12 @@ class EstimateStatus(eqx.Enumeration):
 
 def status_code(item) -> Int[Array, ""]:
     """The int32 code of an :class:`EstimateStatus` item (its index in the enumeration)."""
-    return jnp.asarray(item._value, jnp.int32)
+    return jnp.asarray(item._value, jnp.int32)  # traced inside jit: no int()
 
 
 _ITEMS = (EstimateStatus.ok, EstimateStatus.weak_signal, EstimateStatus.fit_residual,
           EstimateStatus.non_finite, EstimateStatus.period_range, EstimateStatus.bad_polarity)
-STATUS_NAMES = {int(item._value): EstimateStatus[item] for item in _ITEMS}
+STATUS_NAMES = {status_index(item): EstimateStatus[item] for item in _ITEMS}
 """Status code → name ("ok", "weak-signal", "fit-residual", "non-finite", "period-range",
 "bad-polarity")."""
 OK, WEAK_PEAK, BAD_FIT, NON_FINITE, PERIOD_RANGE, BAD_POLARITY = sorted(STATUS_NAMES)
@@ -65,9 +66,8 @@ class PhaseEstimate(eqx.Module):
     @property
     def status_names(self):
         """The status name of each element ("ok", …): a str, or an array of them."""
-        names = np.vectorize(lambda c: STATUS_NAMES.get(int(c), f"unknown-{int(c)}"),
-                             otypes=[object])(np.asarray(self.status))
-        return str(names) if names.ndim == 0 else names.astype(str)
+        names = status_names(self.status, STATUS_NAMES)
+        return names if isinstance(names, str) else names.astype(str)
 
     @property
     def ok(self):

@@ -19,6 +19,7 @@ import optimistix as optx
 from jaxtyping import Array, Float, Int
 
 from .._pose import Pose, wrap_angle
+from .._status import status_names
 from ..layout import HPCode
 from ..render._camera import Camera
 from ..render._forward import TAIL_SIGMAS, coverage_at, pixel_variance, signal_levels
@@ -335,10 +336,7 @@ class RefineResult(eqx.Module):
     @property
     def status_name(self) -> str | np.ndarray:
         """The status name(s) of :data:`REFINE_STATUS` (an array of names for a batch)."""
-        code = np.asarray(self.status)
-        if code.ndim == 0:
-            return REFINE_STATUS[int(code)]
-        return np.vectorize(lambda i: REFINE_STATUS[int(i)], otypes=[object])(code)
+        return status_names(self.status, REFINE_STATUS)
 
     def __repr__(self) -> str:
         if isinstance(self.status, jax.core.Tracer):

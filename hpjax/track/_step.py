@@ -38,6 +38,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int, Shaped
 
 from .._pose import Pose
+from .._status import status_names
 from ..estimate._frame import (
     FRAME_STATUS_NAMES,
     FrameStatus,
@@ -156,8 +157,7 @@ class TrackResult(eqx.Module):
     @property
     def status_names(self) -> np.ndarray:
         """The status of each marker as a name ("ok", "jump", …; see :class:`FrameStatus`)."""
-        names = np.vectorize(lambda k: TRACK_STATUS_NAMES.get(int(k), str(k)), otypes=[object])
-        return names(np.asarray(self.status))
+        return status_names(self.status, TRACK_STATUS_NAMES)
 
     def __repr__(self) -> str:
         status = np.asarray(self.status)
