@@ -32,9 +32,11 @@ from .layout import HPCode
 from .render._camera import Camera
 from .render._forward import (
     chunk_size,
+    coverage_at,
     noise_free_image,
     pixel_variance,
     saturation_level,
+    signal_levels,
     window_reach,
 )
 from .render._render import scene_batch
@@ -204,11 +206,52 @@ def _as_scene(code, pose):
     return tuple(codes), poses
 
 
-def _jacobian_one(codes, poses, geometry, shape, sign, quadrature, nuisance, reaches):
-    """Noise-free image μ (flat) and its Jacobian for one scalar scene.
+def _code_window(code: HPCode, camera: Camera, reach: float | None) -> int | None:
+    """Side (px, static) of the square window around a code's centre outside which its coverage
+    is exactly 0 (the code's circumscribed circle plus the PSF's reach and the pixel aperture),
+    or None when it would not be smaller than the image (or the reach is unknown)."""
+    if reach is None:
+        return None
+    try:
+        module_px = code.module_size / float(np.asarray(camera.pixel_size))
+    except Exception:
+        return None
+    radius = (code.n_modules / 2 * np.sqrt(2) + reach) * module_px + 1.0
+    side = int(np.ceil(2 * radius)) + 2
+    return side if side * side < camera.shape[0] * camera.shape[1] else None
+
+
+def _window_pixels(pose, side: int, shape, dtype):
+    """Pixel centres (px) of the ``side``² window around ``pose`` plus one pixel far outside
+    every code, and their counts: 1 for window pixels inside the image, 0 outside it, and the
+    number of image pixels outside the window for the far one (they all share its value)."""
+    rows, cols = shape
+    r0 = jnp.floor(pose.y - side / 2).astype(jnp.int32)
+    c0 = jnp.floor(pose.x - side / 2).astype(jnp.int32)
+    r = r0 + jnp.arange(side)
+    c = c0 + jnp.arange(side)
+    in_r = ((r >= 0) & (r < rows)).astype(dtype)
+    in_c = ((c >= 0) & (c < cols)).astype(dtype)
+    inside = (in_r[:, None] * in_c[None, :]).reshape(-1)
+    far = jnp.asarray(rows * cols, dtype) - jnp.sum(inside)
+    py = jnp.broadcast_to(r[:, None], (side, side)).reshape(-1).astype(dtype)
+    px = jnp.broadcast_to(c[None, :], (side, side)).reshape(-1).astype(dtype)
+    away = jnp.asarray(-4.0 * side, dtype)  # beyond the window: coverage exactly 0
+    return (jnp.concatenate([px, (c0 + away)[None]]),
+            jnp.concatenate([py, (r0 + away)[None]]),
+            jnp.concatenate([inside, far[None]]))
+
+
+def _jacobian_one(codes, poses, geometry, shape, sign, quadrature, nuisance, reaches, window):
+    """Noise-free image μ (flat), its Jacobian and each entry's pixel count, for one scalar
+    scene.
 
     The Jacobian is (pixels × parameters) with the parameters (x, y, θ of code 0, pixel_size,
-    *nuisance*, x, y, θ of codes 1, 2, …); :func:`crlb` permutes them for ``which``.
+    *nuisance*, x, y, θ of codes 1, 2, …); :func:`crlb` permutes them for ``which``. With a
+    ``window`` side (one code: :func:`_code_window`) only the pixels near the code are
+    evaluated: every pixel outside the window has the background's value and derivatives,
+    which one far pixel carries with their count (the same Fisher information, ≈ 6× fewer
+    pixels for a code filling a third of the frame). Without it every pixel counts once.
 
     ``geometry`` holds the arrays pixel_size, psf_sigma, background, contrast and saturation
     (or None); everything that only weights the pixels (noise model, gain, bits) stays out of
@@ -222,7 +265,12 @@ def _jacobian_one(codes, poses, geometry, shape, sign, quadrature, nuisance, rea
         head += [p.x, p.y, p.theta]
     phi0 = jnp.stack([jnp.asarray(v, dtype) for v in head])
     n_tan = phi0.shape[0]
-    chunk = chunk_size(shape[0] * shape[1], quadrature, codes, reaches, n_tan)
+    if window is None:
+        n_pix, counts = shape[0] * shape[1], jnp.ones(shape[0] * shape[1], dtype)
+    else:
+        px, py, counts = _window_pixels(poses[0], window, shape, dtype)
+        n_pix = px.shape[0]
+    chunk = chunk_size(n_pix, quadrature, codes, reaches, n_tan)
 
     def mean(phi):
         values = dict(geometry)
@@ -231,6 +279,11 @@ def _jacobian_one(codes, poses, geometry, shape, sign, quadrature, nuisance, rea
         for j in range(1, len(poses)):
             i = 4 + len(nuisance) + 3 * (j - 1)
             new.append(Pose(phi[i], phi[i + 1], phi[i + 2]))
+        if window is not None:
+            cov = coverage_at(codes[0], new[0], phi[3], values["psf_sigma"], px, py,
+                              quadrature, reaches[0], chunk)
+            return signal_levels(cov, values["background"], values["contrast"], sign,
+                                 values["saturation"])
         img = noise_free_image(
             codes, new, shape, pixel_size=phi[3], psf_sigma=values["psf_sigma"],
             background=values["background"], contrast=values["contrast"], sign=sign,
@@ -239,21 +292,21 @@ def _jacobian_one(codes, poses, geometry, shape, sign, quadrature, nuisance, rea
 
     mu, jvp_fn = jax.linearize(mean, phi0)
     jac = jax.vmap(jvp_fn, out_axes=1)(jnp.eye(n_tan, dtype=dtype))  # (pixels, params)
-    return mu, jac
+    return mu, jac, counts
 
 
 _jacobian_jit = eqx.filter_jit(_jacobian_one)
 
 
-def _weighted_fisher(mu, jac, camera: Camera, noise: str, quantization: bool):
-    """Jᵀ W J for the diagonal Gaussian noise of ``camera`` (batch axes first)."""
+def _weighted_fisher(mu, jac, counts, camera: Camera, noise: str, quantization: bool):
+    """Σ counts·Jᵀ W J for the diagonal Gaussian noise of ``camera`` (batch axes first)."""
     var = pixel_variance(mu, camera, noise, quantization)
     weight = 1.0 / var
     if noise == "gaussian":
         # ½ tr(Σ⁻¹ ∂_j Σ Σ⁻¹ ∂_k Σ) with ∂v = ∂μ/gain where the signal is positive
         dv = jnp.where(mu > 0, 1.0 / camera.gain, 0.0)
         weight = weight + 0.5 * (dv / var) ** 2
-    fisher = jnp.einsum("...np,...n,...nq->...pq", jac, weight, jac)
+    fisher = jnp.einsum("...np,...n,...nq->...pq", jac, weight * counts, jac)
     return 0.5 * (fisher + jnp.swapaxes(fisher, -1, -2))
 
 
@@ -348,17 +401,19 @@ def crlb(
     geometry = dict(
         pixel_size=camera.pixel_size, psf_sigma=camera.psf_sigma, background=camera.background,
         contrast=camera.contrast, saturation=saturation_level(camera))
-    static = (tuple(camera.shape), camera.sign, camera.quadrature, nuisance, reaches)
+    window = _code_window(codes[0], camera, reaches[0]) if len(codes) == 1 else None
+    static = (tuple(camera.shape), camera.sign, camera.quadrature, nuisance, reaches, window)
     if batch == ():
         # arrays, not Python floats: filter_jit would make floats static (a compile per pose)
         poses = [Pose(*(jnp.asarray(f) for f in (p.x, p.y, p.theta))) for p in poses]
-        mu, jac = _jacobian_jit(codes, poses, geometry, *static)
+        mu, jac, counts = _jacobian_jit(codes, poses, geometry, *static)
     else:
         batched = [Pose(*(jnp.broadcast_to(jnp.asarray(f), batch) for f in (p.x, p.y, p.theta)))
                    for p in poses]
         # the same compiled function as under a user's jax.vmap over poses
-        mu, jac = jax.vmap(lambda ps: _jacobian_jit(codes, ps, geometry, *static))(batched)
-    fisher = _weighted_fisher(mu, jac[..., perm], camera, noise, quantization)
+        mu, jac, counts = jax.vmap(
+            lambda ps: _jacobian_jit(codes, ps, geometry, *static))(batched)
+    fisher = _weighted_fisher(mu, jac[..., perm], counts, camera, noise, quantization)
     std = jnp.sqrt(jnp.diagonal(_inverse(fisher), axis1=-2, axis2=-1))
     if batch == ():
         _check_bound(std, names, camera)

@@ -93,6 +93,23 @@ def test_fisher_matches_finite_differences_of_render():
                                atol=2e-5)
 
 
+def test_window_around_the_code_gives_the_whole_image_bound(monkeypatch):
+    """The Fisher information summed over the window around a single code (plus the count of
+    background pixels outside it) equals the sum over every pixel of the image: dark dots,
+    shot noise, a full well, σ fitted, one code inside and one partly outside the frame."""
+    import hpjax.bounds as bounds
+
+    cam = dataclasses.replace(CAM, shape=(112, 128), polarity="dark", gain=50.0, full_well=30.0)
+    pose = hpjax.Pose(np.array([60.5, 118.4]), np.array([55.0, 30.1]), np.array([0.2, 1.1]))
+    reach = bounds.window_reach(CODE, cam.pixel_size, cam.psf_sigma)
+    assert bounds._code_window(CODE, cam, reach) is not None  # the window path is taken
+    windowed = crlb(CODE, pose, cam, nuisance=ALL)
+    monkeypatch.setattr(bounds, "_code_window", lambda *args: None)
+    whole = crlb(CODE, pose, cam, nuisance=ALL)
+    for k in range(2):
+        _assert_same_fisher(windowed.fisher[k], whole.fisher[k], atol=1e-12)
+
+
 def test_nuisance_can_only_increase_the_bound():
     b0 = crlb(CODE, POSE, CAM, nuisance=())
     b1 = crlb(CODE, POSE, CAM, nuisance=("background", "contrast"))
