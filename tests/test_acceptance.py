@@ -61,11 +61,12 @@ def _noisy_sweep(n, seed, with_refine):
     """Std of the detect (and refine) errors over the CRLB, the count of images whose code was
     measured (a marker within 1 px of the truth, its pose measured: ok or id-uncertain) and the
     count of those with a wrong ID reported ok (at σ = 650 DN and 4 px modules an ID bit has
-    an SNR of only ≈ 4: such IDs are id-uncertain)."""
+    an SNR of only ≈ 4: such IDs are id-uncertain). The bound is the mean over the first 6
+    measured poses (it varies by ≈ 1e-4 with the pose: the code is well inside the frame)."""
     code = HPCode(33, 8.0, 5)
     cam = Camera((512, 512), pixel_size=1.0, psf_sigma=1.0, background=1000.0,
                  contrast=2000.0, read_noise=650.0, bits=12)
-    errs, errs_refined, bounds, wrong_id = [], [], [], 0
+    errs, errs_refined, measured, wrong_id = [], [], [], 0
     for i, t in enumerate(_poses(n, seed)):
         img = np.asarray(render_image(code, t, cam, key=jax.random.key(seed * 10000 + i)))
         near = [m for m in detect(img, period=8.0) if m.status in ("ok", "id-uncertain")
@@ -74,10 +75,12 @@ def _noisy_sweep(n, seed, with_refine):
             continue
         wrong_id += near[0].ok and near[0].id != 5  # an ID reported ok yet wrong
         errs.append(_err(near[0], t))
-        bounds.append(np.asarray(crlb(code, t, cam).std[:3]))
+        measured.append(t)
         if with_refine:
             errs_refined.append(_err(refine(img, near, cam)[0], t))
-    bound = np.mean(bounds, axis=0)
+    first = measured[:6]
+    batch = Pose(*(np.array([float(getattr(t, f)) for t in first]) for f in ("x", "y", "theta")))
+    bound = np.asarray(crlb(code, batch, cam).std[:, :3]).mean(axis=0)
     ratio = np.array(errs).std(0) / bound
     ratio_refined = np.array(errs_refined).std(0) / bound if with_refine else None
     return ratio, ratio_refined, len(errs), wrong_id
