@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 import re
 import sys
 import time
@@ -137,24 +136,12 @@ def _frames(sources, bits):
 
 
 def _refine(image, markers, psf_sigma):
-    """``hpjax.refine`` with a camera whose noise (read noise, gain where measurable) is
-    estimated from the image itself (:func:`hpjax.estimate_noise`), plus the quantisation
-    noise (1/√12 DN) of an integer image."""
-    import numpy as np
+    """``hpjax.refine`` of the ok markers with a camera whose noise (read noise, gain where
+    measurable) is estimated from the image itself (:func:`hpjax.estimate_noise`), plus the
+    quantisation noise (1/√12 DN) of an integer image."""
+    from hpjax.estimate._last_step import refine_measured
 
-    import hpjax
-
-    ok = [m for m in markers if m.ok]
-    if not ok:
-        return markers
-    img = np.asarray(image, np.float64)
-    noise = hpjax.estimate_noise(img, markers, psf_sigma=psf_sigma)
-    read = noise.read_noise
-    if np.asarray(image).dtype.kind in "iub":  # integer DN: at least the quantisation noise
-        read = math.hypot(read, 1 / math.sqrt(12))
-    camera = hpjax.Camera(img.shape, pixel_size=float(ok[0].pixel_size), psf_sigma=psf_sigma,
-                          polarity=ok[0].polarity, read_noise=read, gain=noise.gain)
-    return hpjax.refine(img, markers, camera)
+    return refine_measured(image, markers, True, psf_sigma=psf_sigma)
 
 
 def _row(file: str, marker) -> dict:
