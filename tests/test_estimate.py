@@ -377,3 +377,59 @@ def test_config_checks():
     for bad in (dict(layout="grid"), dict(passes=0), dict(iterations=0), dict(band_window=4)):
         with pytest.raises(ValueError, match="EstimatorConfig"):
             EstimatorConfig(**bad)
+
+
+def _illumination(images, kind, direction, span):
+    """Images (contrast 1, substrate 0) under an additive ramp of 1.5 contrasts (3000 DN at
+    2000 DN contrast) or a gain 0.5 → 1 over a 512 px frame, along x, y or the diagonal;
+    ``span`` the images' share of that frame. A substrate of 0.5 makes the gain act on a
+    background as well as on the code."""
+    t = np.arange(images.shape[-1]) / (images.shape[-1] - 1) * span
+    f = {"x": t[None, :], "y": t[:, None], "diagonal": (t[None, :] + t[:, None]) / 2}[direction]
+    base = np.asarray(images) + 0.5
+    return base + 1.5 * f if kind == "ramp" else base * (0.5 + 0.5 * f)
+
+
+@pytest.mark.parametrize("kind", ["ramp", "gain"])
+def test_illumination_does_not_bias_the_centre(ideal, kind):
+    """An additive ramp (3000 DN over 512 px at 2000 DN contrast) or a gain 0.5 → 1 over 512 px,
+    along x, y or the diagonal, moved the centre by up to 9.8e-3 px (ramp) and 4.4e-3 px (gain)
+    at 4 px periods, S = 128 (odd about the centre, they leak into the symmetric passes'
+    phases); the symmetric passes now fit them out under their mask: measured within 1.7e-7 px
+    of the ideal images' poses, θ unchanged (the frequency passes see no ramp: ≤ 2.9e-6 rad)."""
+    code, imgs, rough, truth = ideal
+    r = Pose(rough.x[:4], rough.y[:4], rough.theta[:4])
+    t4 = tuple(t[:4] for t in truth)
+    base = estimate_phase(imgs[:4], r, np.full(4, 4.0), n_modules=33)
+    for direction in ("x", "y", "diagonal"):
+        lit = _illumination(imgs[:4], kind, direction, (S - 1) / 511)
+        est = estimate_phase(lit, r, np.full(4, 4.0), n_modules=33)
+        assert list(est.status_names) == ["ok"] * 4, direction
+        dx, dy, dth, _ = _errors(est, t4, 4.0)
+        assert np.max(np.hypot(dx, dy)) < 2e-3, direction  # the acceptance bound
+        # against the ideal images' poses (their own error is ≈ 1e-5 px at 4 px)
+        shift = np.hypot(np.asarray(est.pose.x - base.pose.x),
+                         np.asarray(est.pose.y - base.pose.y))
+        assert np.max(shift) < 1e-6, (direction, shift)
+        assert np.max(np.abs(dth)) < 1e-5, direction
+
+
+@pytest.mark.slow
+def test_illumination_detect_on_a_frame():
+    """detect on a noise-free 512² frame (N = 33, 8 px, 1000 DN substrate, 2000 DN contrast)
+    under a diagonal ramp 0 → 3000 DN and a diagonal gain 0.5 → 1: the centre within 2e-3 px
+    (it was 9.3e-3 and 3.5e-3 px off; ≤ 1.2e-7 px now). Slow: ≈ 27 s on a loaded 2-core
+    machine, most of it detect's compilations at 512²."""
+    code = HPCode(33, 8.0, 300)
+    cam = Camera((512, 512), pixel_size=1.0, psf_sigma=1.0, background=1000.0, contrast=2000.0)
+    truth = Pose(251.3, 262.7, 0.4)
+    img = np.asarray(render_image(code, truth, cam))
+    t = np.arange(512) / 511
+    f = (t[None, :] + t[:, None]) / 2
+    for label, lit in (("ramp", img + 3000.0 * f), ("gain", img * (0.5 + 0.5 * f))):
+        (m,) = [m for m in hpjax.detect(lit, period=8.0, snapshot=256) if m.status == "ok"]
+        assert m.id == 300, label
+        err = np.hypot(float(m.pose.x) - truth.x, float(m.pose.y) - truth.y)
+        assert err < 2e-3, (label, err)
+        assert err < 2e-5, (label, err)  # regression bar (measured ≤ 1e-6 px)
+        assert abs(float(m.pose.theta) - truth.theta) < 1e-5, label

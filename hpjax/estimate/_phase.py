@@ -11,7 +11,10 @@ from the snapshot apodised by a mask of the periodic area that is point-symmetri
 centre, placed from the frequency passes' pose: the Fourier transform of a real scene that is
 point-symmetric about c is e^(−i k·c) times a real function at every frequency k, so the phases
 of the masked snapshot's transform at the lattice frequencies give c without any bias from the
-asymmetric content (corner finder, ID) or from the band-pass.
+asymmetric content (corner finder, ID) or from the band-pass. Under that mask the snapshot's
+level and ramp are removed and its contrast gradient divided out first, by fits whose odd
+moments the symmetric code does not reach (``_background``): an illumination ramp or gradient,
+odd about c, would otherwise move those phases.
 
 Everything here is pure, static-shaped JAX: ``estimate_phase`` is jit-compiled, vmapped over a
 batch and differentiable with respect to the snapshot pixels. This module holds the public entry,

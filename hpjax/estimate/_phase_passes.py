@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._background import flatten_background
 from ._phase_masks import CodeMask, mask_at, tukey_window
 
 TWO_PI = 2 * np.pi
@@ -283,22 +284,18 @@ def symmetric_pass(snapshot, cx, cy, lattice: Lattice, phase_pol, mask: CodeMask
 
     The transform of a real scene point-symmetric about c is e^(−i k·c) times a real function,
     so at each lattice frequency k_j (fixed from the frequency passes) the phase of
-    D_j = Σ_p m(p)·(s(p) − level)·e^(−i k_j·(p − c₀)) is φ_j − k_j·(c − c₀) (φ_j the
-    component's phase at the centre: polarity, odd centre). A separable sum: one
-    (S, S) × (S, 2P) real matrix product, then P dot products along y.
+    D_j = Σ_p m(p)·f(p)·e^(−i k_j·(p − c₀)) is φ_j − k_j·(c − c₀) (φ_j the component's
+    phase at the centre: polarity, odd centre), f the snapshot less its level and ramp and
+    divided by its contrast gradient, fitted under the mask (``_background``: odd about c₀,
+    they would move the phases). A separable sum: one (S, S) × (S, 2P) real matrix product,
+    then P dot products along y.
     """
     ks = lattice.ks
     part, px_x, px_y = _window_at(snapshot, cx, cy, side)
     full_mask = mask_at(mask, cx, cy, lattice.theta, lattice.period, px_x[None, :],
                         px_y[:, None], snapshot.shape[0] / 2 - 3.0, symmetric=True,
                         disc=with_disc)
-    # the level under the mask, from every other pixel of each other row: an error δ in it
-    # adds δ·Σ m·e^(−i k·(p − c₀)), real and small (the mask is smooth and symmetric about
-    # c₀), and so moves the phases by ≈ δ/A · 1e-2 · k·(c − c₀): nothing (the same poses
-    # to the digits printed, ideal and noisy) for a quarter of the reads
-    sub_mask, sub_snap = full_mask[::2, ::2], part[::2, ::2]
-    level = jnp.sum(sub_mask * sub_snap) / jnp.sum(sub_mask)
-    masked = (part - level) * full_mask
+    masked = flatten_background(part, full_mask, px_x - cx, px_y - cy)
     arg_x = ks[:, 0:1] * (px_x - cx)[None, :]  # (P, S)
     arg_y = ks[:, 1:2] * (px_y - cy)[None, :]
     p = ks.shape[0]
