@@ -15,7 +15,6 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optimistix as optx
 from jaxtyping import Array, Float, Int
 
 from .._pose import Pose, wrap_angle
@@ -194,16 +193,13 @@ def _noise_weights(mu0, mask, camera: Camera):
     return mask / jnp.sqrt(var), noiseless
 
 
-def _uncertainty(residuals, p, data, dof, noiseless, cfg: Config):
-    """Reduced χ² and the Gauss–Newton standard errors of the scaled parameters (× √χ²_red
-    when the noise is unknown; NaN without ``cfg.std``)."""
-    dtype = p.dtype
-    if not cfg.std:
-        r = residuals(p, data)
-        return jnp.sum(r * r) / dof, jnp.full(cfg.n_par, jnp.nan, dtype)
-    r, lin = jax.linearize(lambda q: residuals(q, data), p)
+def _uncertainty(r, jac, dof, noiseless, cfg: Config):
+    """Reduced χ² and the Gauss–Newton standard errors of the scaled parameters from the
+    residuals ``r`` and Jacobian ``jac`` at the fit (× √χ²_red when the noise is unknown; NaN
+    without ``cfg.std``)."""
     chi2 = jnp.sum(r * r) / dof
-    jac = jax.vmap(lin, out_axes=1)(jnp.eye(cfg.n_par, dtype=dtype))
+    if not cfg.std:
+        return chi2, jnp.full(cfg.n_par, jnp.nan, r.dtype)
     fisher = jac.T @ jac
     d = jnp.sqrt(jnp.diagonal(fisher))
     cov = jnp.linalg.inv(fisher / (d[:, None] * d[None, :])) / (d[:, None] * d[None, :])
@@ -211,20 +207,74 @@ def _uncertainty(residuals, p, data, dof, noiseless, cfg: Config):
     return chi2, jnp.sqrt(jnp.diagonal(cov))
 
 
+SOLVED, MAX_STEPS, FAILED = 0, 1, 2
+"""Outcomes of :func:`levenberg_marquardt`."""
+
+
+def levenberg_marquardt(residuals, n_par: int, dtype, cfg: Config):
+    """Minimise Σ residuals(p)² from p = 0 by Levenberg–Marquardt with Marquardt's scaling
+    (Madsen, Nielsen & Tingleff, *Methods for non-linear least squares problems*, 2004, §3.2).
+
+    Every trial point is linearised once (``jax.linearize``, the model's closed-form JVPs, one
+    tangent per parameter), so an accepted trial brings its Jacobian for the next step and the
+    last one serves the standard errors: a fit costs one Jacobian per step, no separate model
+    evaluation. The fit stops when a step changes every scaled parameter by less than
+    atol + rtol·|p| (``cfg``) — the step it would take next is then (Gauss–Newton being
+    quadratically convergent near a good fit) far below that. Returns p, its residuals and
+    Jacobian, the steps taken and :data:`SOLVED`/:data:`MAX_STEPS`/:data:`FAILED` (the
+    damping ran away: no step lowered the cost).
+    """
+    eye = jnp.eye(n_par, dtype=dtype)
+
+    def linearise(p):
+        r, lin = jax.linearize(residuals, p)
+        return r, jax.vmap(lin, out_axes=1)(eye)
+
+    def cost_of(r):
+        c = jnp.sum(r * r)
+        return jnp.where(jnp.isfinite(c), c, jnp.inf)
+
+    p0 = jnp.zeros(n_par, dtype)
+    r0, j0 = linearise(p0)
+    init = (p0, r0, j0, cost_of(r0), jnp.asarray(1e-3, dtype), jnp.asarray(0, jnp.int32),
+            jnp.asarray(False), jnp.asarray(False))
+
+    def cond(state):
+        *_, steps, done, failed = state
+        return (steps < cfg.max_steps) & ~done & ~failed
+
+    def body(state):
+        p, r, jac, cost, lam, steps, _, _ = state
+        h = jac.T @ jac
+        g = jac.T @ r
+        diag = jnp.maximum(jnp.diagonal(h), jnp.finfo(dtype).tiny)
+        step = jnp.linalg.solve(h + lam * jnp.diag(diag), -g)
+        q = p + step
+        rq, jq = linearise(q)
+        cq = cost_of(rq)
+        small = jnp.all(jnp.abs(step) <= cfg.atol + cfg.rtol * jnp.abs(q)) & jnp.isfinite(cq)
+        accept = (cq <= cost) | small
+        keep = lambda new, old: jnp.where(accept, new, old)
+        lam = jnp.where(accept, jnp.maximum(lam / 4, 1e-9), lam * 8)
+        return (keep(q, p), keep(rq, r), keep(jq, jac), keep(cq, cost), lam, steps + 1,
+                accept & small, lam > 1e12)
+
+    p, r, jac, _, _, steps, done, failed = jax.lax.while_loop(cond, body, init)
+    outcome = jnp.where(done, SOLVED, jnp.where(failed, FAILED, MAX_STEPS))
+    return p, r, jac, steps, outcome
+
+
 def _status(result, finite, moved, still, sd, chi2, noiseless, saturated, cfg: Config):
     """The :class:`RefineStatus` of a fit (the first that applies, most serious first)."""
     S = RefineStatus
-    status = S.where(result == optx.RESULTS.nonlinear_max_steps_reached, S.max_steps,
-                     S.converged)
+    status = S.where(result == MAX_STEPS, S.max_steps, S.converged)
     mismatch = ~noiseless & (chi2 > CHI2_MAX)
     status = S.where(mismatch, S.model_mismatch, status)
     status = S.where(still, S.not_moved, status)
     if cfg.std:
         status = S.where(jnp.maximum(sd[0], sd[1]) > NOISE_LIMIT, S.noise_dominated, status)
     status = S.where(saturated, S.saturated, status)
-    solver_failed = (result != optx.RESULTS.successful) & (
-        result != optx.RESULTS.nonlinear_max_steps_reached)
-    status = S.where(solver_failed, S.failed, status)
+    status = S.where(result == FAILED, S.failed, status)
     status = S.where(moved > MAX_MOVE, S.moved_too_far, status)
     return S.where(finite, status, S.non_finite)
 
@@ -264,19 +314,16 @@ def fit_one(image, offset, pose0, s0, sign, code, mask, camera: Camera, cfg: Con
     start = (x0, y0, th0, s0, b0, c0, sig0, radius)
     data = (crop[near], inv_std[near], crop, inv_std * far)
 
-    def residuals(p, args):
-        img_near, w_near, img, w_far = args
+    def residuals(p):
+        img_near, w_near, img, w_far = data
         x, y, th, s, b, c, sig = unpack(p, start, cfg)
         model = signal_levels(coverage(x, y, th, s, sig), b, c, sign, saturation)
         bg = b if saturation is None else jnp.minimum(b, saturation)
         return jnp.concatenate([w_near * (img_near - model), w_far * (img - bg)])
 
-    solver = optx.LevenbergMarquardt(rtol=cfg.rtol, atol=cfg.atol)
-    sol = optx.least_squares(residuals, solver, jnp.zeros(cfg.n_par, dtype), args=data,
-                             max_steps=cfg.max_steps, throw=False)
-    p = sol.value
+    p, r, jac, n_steps, result = levenberg_marquardt(residuals, cfg.n_par, dtype, cfg)
     dof = jnp.maximum(jnp.sum(mask > 0) - cfg.n_par, 1)
-    chi2, sd = _uncertainty(residuals, p, data, dof, noiseless, cfg)
+    chi2, sd = _uncertainty(r, jac, dof, noiseless, cfg)
 
     x, y, th, s, b, c, sig = unpack(p, start, cfg)
     moved = jnp.max(jnp.linalg.norm(corners(x, y, th, s, half) - corners(x0, y0, th0, s0, half),
@@ -288,14 +335,14 @@ def fit_one(image, offset, pose0, s0, sign, code, mask, camera: Camera, cfg: Con
         top = plateau((crop >= cfg.full_scale - 0.5).reshape(cfg.crop)).reshape(-1)
         sat_frac = jnp.sum(in_code & top[near]) / jnp.maximum(jnp.sum(in_code), 1)
     finite = jnp.all(jnp.isfinite(p)) & jnp.isfinite(chi2) & enough
-    status = _status(sol.result, finite, moved, jnp.all(p == 0), sd, chi2, noiseless,
+    status = _status(result, finite, moved, jnp.all(p == 0), sd, chi2, noiseless,
                      sat_frac > SATURATED_FRACTION, cfg)
     keep = (status == RefineStatus.converged) | (status == RefineStatus.max_steps)
     out = jnp.stack([x + offset[1].astype(dtype), y + offset[0].astype(dtype), th, s, b, c,
                      jnp.asarray(sig, dtype)])
     out = jnp.where(keep, out, jnp.stack([pose0[0], pose0[1], th0, s0, b0, c0, sig0]))
     std = jnp.stack([sd[0], sd[1], sd[2] / radius, s * sd[3] / radius])
-    return (out, sol.stats["num_steps"], status._value.astype(jnp.int32), chi2, moved, std,
+    return (out, n_steps, status._value.astype(jnp.int32), chi2, moved, std,
             sat_frac)
 
 

@@ -14,6 +14,11 @@ patch) the double sum is a product of two single sums. Each sum is written over 
 within the PSF's reach (beyond, erf = ∓1 to within 1e-10). The derivatives are in closed form
 (custom JVPs). The pixel aperture (a 1 px box) is integrated by Gauss–Legendre quadrature of
 the smooth blurred field.
+
+In float64 the erf is evaluated as 1 − exp(−z²)·erfcx(|z|) with erfcx a Chebyshev series in
+t = (|z| − 2)/(|z| + 2) (:func:`erf_and_gauss`): branch-free, so it vectorises (≈ 5× faster
+than XLA's float64 erf on a CPU), within 1e-15 of the exact erf, and it shares exp(−z²) with the
+derivative.
 """
 
 from __future__ import annotations
@@ -39,6 +44,45 @@ def gauss_legendre(order: int) -> tuple[np.ndarray, np.ndarray]:
     """Nodes in [−½, ½] and weights (summing to 1) of the ``order``-point Gauss–Legendre rule."""
     x, w = np.polynomial.legendre.leggauss(int(order))
     return x / 2, w / 2
+
+
+_ERFCX_K = 2.0
+"""Scale of the map t = (|z| − K)/(|z| + K) of [0, ∞) onto [−1, 1) for the erfcx series."""
+
+
+def _erfcx_chebyshev(degree: int = 24, nodes: int = 200) -> np.ndarray:
+    """Chebyshev coefficients (in t) of erfcx(z) = exp(z²)·erfc(z) on z ≥ 0, by interpolation
+    at ``nodes`` Chebyshev points: the series of degree 24 is within 7e-16 of erf (measured on
+    a 1e-5 grid of [−8, 8])."""
+    from scipy.special import erfcx
+
+    t = np.cos(np.pi * (np.arange(nodes) + 0.5) / nodes)
+    return np.polynomial.chebyshev.chebfit(t, erfcx(_ERFCX_K * (1 + t) / (1 - t)), degree)
+
+
+_ERFCX = _erfcx_chebyshev()
+
+
+def erf_and_gauss(z):
+    """erf(z) and exp(−z²) (elementwise).
+
+    float64: sign(z)·(1 − exp(−z²)·erfcx(|z|)), erfcx by Clenshaw's recurrence on its
+    Chebyshev series (:func:`_erfcx_chebyshev`) read at min(|z|, 30) (beyond, exp(−z²) = 0 and
+    erf = ±1 exactly, infinite arguments included); absolute error ≤ 7e-16. Other dtypes: XLA's
+    erf.
+    """
+    gauss = jnp.exp(-z * z)
+    if z.dtype != jnp.float64:
+        return jax.scipy.special.erf(z), gauss
+    a = jnp.minimum(jnp.abs(z), 30.0)
+    t = (a - _ERFCX_K) / (a + _ERFCX_K)
+    t2 = 2 * t
+    b1 = jnp.zeros_like(t)
+    b2 = jnp.zeros_like(t)
+    for ck in _ERFCX[:0:-1]:
+        b1, b2 = t2 * b1 - b2 + ck, b1
+    erfcx = t * b1 - b2 + _ERFCX[0]
+    return jnp.sign(z) * (1 - gauss * erfcx), gauss
 
 
 def window_reach(code: HPCode, pixel_size, psf_sigma) -> float | None:
@@ -86,8 +130,9 @@ def _edges(a, lo, m: int, sigma_m):
     root2s = jnp.sqrt(jnp.asarray(2.0, dtype)) * sigma_m
     edges = lo.astype(dtype)[:, None] + jnp.arange(m, dtype=dtype)[None, :]
     z = (edges[:, None, :] - a[..., None]) / root2s
-    g = jnp.exp(-z * z) * jnp.asarray(2 / math.sqrt(math.pi), dtype)
-    return jax.scipy.special.erf(z), -g / root2s, -(z * g) / sigma_m
+    e, gauss = erf_and_gauss(z)
+    g = gauss * jnp.asarray(2 / math.sqrt(math.pi), dtype)
+    return e, -g / root2s, -(z * g) / sigma_m
 
 
 def _edge_weights(cells):
