@@ -8,7 +8,8 @@ estimate would be (0.05 px, 1 mrad, 1e-3 in pixel size). It times the first ``re
 (compilation included) apart from the steady state (best of ``--repeats``), a batch of four
 markers in one call (four codes of a 768² frame at 8 px period, per marker), and one 256×256
 complex FFT (complex128: refine fits in float64 with x64 on, as here) in the same run, and
-prints the ratios refine / FFT per marker, the LM steps, the pose errors and the standard
+prints the ratios refine / FFT per marker (wall time, and processor time of all threads, the
+steadier measure on a shared machine), the LM steps, the pose errors and the standard
 errors; then a breakdown of one steady-state fit into the model, its Jacobian and the rest
 (solver and standard errors). No thresholds.
 """
@@ -23,7 +24,7 @@ jax.config.update("jax_enable_x64", True)  # refine then fits in float64
 
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from _timing import fft_seconds, timed  # noqa: E402
+from _timing import cpu_timed, fft_cpu_seconds, fft_seconds, timed  # noqa: E402
 
 import hpjax  # noqa: E402
 from hpjax.estimate._marker import Marker  # noqa: E402
@@ -73,17 +74,19 @@ def main(argv=None) -> None:
         run = lambda im, markers=markers, cam=cam: hpjax.refine(im, markers, cam)
         t_first, out = timed(run, img)
         t = min(timed(run, img)[0] for _ in range(max(1, args.repeats)))
-        rows.append((name, t_first, t / len(markers), out, truths))
+        t_cpu = min(cpu_timed(run, img)[0] for _ in range(max(1, args.repeats)))
+        rows.append((name, t_first, t / len(markers), t_cpu / len(markers), out, truths))
     t_fft = min(t_fft, fft_seconds(256, jnp.float64))  # again: shared machines are noisy
-    print(f"fft 256² (complex128): {t_fft * 1e3:.3f} ms")
-    print(f"{'case':24} {'first s':>8} {'ms/marker':>10} {'/fft':>8}  steps  "
+    c_fft = fft_cpu_seconds(256, jnp.float64)
+    print(f"fft 256² (complex128): {t_fft * 1e3:.3f} ms wall, {c_fft * 1e3:.3f} ms processor")
+    print(f"{'case':24} {'first s':>8} {'ms/marker':>10} {'/fft':>8} {'cpu/fft':>8}  steps  "
           f"err x, y (px)        std x (px)")
-    for name, t_first, t, out, truths in rows:
+    for name, t_first, t, t_cpu, out, truths in rows:
         q = [m.quality for m in out]
         errs = "; ".join(f"{float(m.pose.x) - x:+.1e} {float(m.pose.y) - y:+.1e}"
                          for m, (x, y, _) in zip(out, truths, strict=True))
         sds = ", ".join(f"{x['refine_std_x']:.1e}" for x in q)
-        print(f"{name:24} {t_first:8.2f} {t * 1e3:10.1f} {t / t_fft:8.0f}  "
+        print(f"{name:24} {t_first:8.2f} {t * 1e3:10.1f} {t / t_fft:8.0f} {t_cpu / c_fft:8.0f}  "
               f"{','.join(str(x['refine_steps']) for x in q):5}  {errs}  "
               f"{sds}  "
               f"[{', '.join(x['refine_status'] for x in q)}]")

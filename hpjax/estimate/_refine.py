@@ -28,7 +28,7 @@ import numpy as np
 from .._pose import Pose, wrap_angle
 from ..layout import HPCode
 from ..render._camera import Camera
-from ..render._forward import chunk_size, window_reach
+from ..render._forward import chunk_size, quadrature_order, window_reach
 from ..render._validate import check_int, check_number, concrete
 from ._marker import STATUS_OK, Marker
 from ._refine_core import (
@@ -184,14 +184,24 @@ def refine_batch(
         reach = window_reach(code, 1.05 * s_hi, sigma_cap)
         n_near = near_count(code.size, s_lo / 1.05, sigma_cap, (rows, cols))
     n_par = 7 if fit_psf else 6
+    order = _model_order(camera, sigma0, fit_psf)
     cfg = Config(n_modules=code.n_modules, period=code.period, crop=(rows, cols), reach=reach,
-                 chunk=chunk_size(n_near, camera.quadrature, (code,), (reach,), n_par + 1,
-                                  batch),
-                 quadrature=camera.quadrature, fit_psf=bool(fit_psf),
+                 chunk=chunk_size(n_near, order, (code,), (reach,), n_par + 1, batch),
+                 quadrature=order, fit_psf=bool(fit_psf),
                  max_steps=int(max_steps), rtol=rtol, atol=atol, n_near=n_near, std=bool(std),
                  full_scale=camera.full_scale)
     res = fit_images(images, poses0, s0, masks, camera, code, cfg)
     return jax.tree.map(lambda a: a[0], res) if single else res
+
+
+def _model_order(camera: Camera, sigma0: float | None, fit_psf: bool) -> int:
+    """Gauss–Legendre order of the fit's pixel-aperture integral: the smallest ≤
+    ``camera.quadrature`` within 1e-5 of the contrast (:func:`quadrature_order`) at the
+    smallest PSF σ the fit may reach (σ₀/1.2 when σ is fitted); ``camera.quadrature`` when σ₀
+    is unknown (traced)."""
+    if sigma0 is None:
+        return camera.quadrature
+    return quadrature_order(sigma0 / SIGMA_HEADROOM if fit_psf else sigma0, camera.quadrature)
 
 
 def _finite_pose(mk: Marker) -> bool:
@@ -420,10 +430,10 @@ def _refine_group(img, markers, layouts, idx, camera, codes, out, opts) -> list[
         return []
     pad = list(range(len(fit))) + [0] * (_next_pow2(len(fit)) - len(fit))
     n_par = 7 if opts["fit_psf"] else 6
+    order = _model_order(camera, sigma0, opts["fit_psf"])
     cfg = Config(n_modules=code.n_modules, period=code.period, crop=crop, reach=reach,
-                 chunk=chunk_size(n_near, camera.quadrature, (code,), (reach,), n_par + 1,
-                                  len(pad)),
-                 quadrature=camera.quadrature, n_near=n_near, **opts)
+                 chunk=chunk_size(n_near, order, (code,), (reach,), n_par + 1, len(pad)),
+                 quadrature=order, n_near=n_near, **opts)
     mks = [markers[fit[j]] for j in pad]
     dtype = img.dtype
     poses0 = jnp.asarray([[float(np.asarray(v)) for v in (m.pose.x, m.pose.y, m.pose.theta)]

@@ -211,25 +211,20 @@ SOLVED, MAX_STEPS, FAILED = 0, 1, 2
 """Outcomes of :func:`levenberg_marquardt`."""
 
 
-def levenberg_marquardt(residuals, n_par: int, dtype, cfg: Config):
-    """Minimise Σ residuals(p)² from p = 0 by Levenberg–Marquardt with Marquardt's scaling
-    (Madsen, Nielsen & Tingleff, *Methods for non-linear least squares problems*, 2004, §3.2).
+def levenberg_marquardt(linearise, n_par: int, dtype, cfg: Config):
+    """Minimise Σ r(p)² from p = 0 by Levenberg–Marquardt with Marquardt's scaling (Madsen,
+    Nielsen & Tingleff, *Methods for non-linear least squares problems*, 2004, §3.2);
+    ``linearise(p)`` gives r(p) and its Jacobian (R, n_par).
 
-    Every trial point is linearised once (``jax.linearize``, the model's closed-form JVPs, one
-    tangent per parameter), so an accepted trial brings its Jacobian for the next step and the
-    last one serves the standard errors: a fit costs one Jacobian per step, no separate model
-    evaluation. The fit stops when a step changes every scaled parameter by less than
-    atol + rtol·|p| (``cfg``) — the step it would take next is then (Gauss–Newton being
-    quadratically convergent near a good fit) far below that. Returns p, its residuals and
-    Jacobian, the steps taken and :data:`SOLVED`/:data:`MAX_STEPS`/:data:`FAILED` (the
-    damping ran away: no step lowered the cost).
+    Every trial point is linearised once (the model's closed-form Jacobian,
+    :func:`hpjax.render._forward.coverage_jacobian`), so an accepted trial brings its Jacobian
+    for the next step and the last one serves the standard errors: a fit costs one Jacobian
+    per step, no separate model evaluation. The fit stops when a step changes every scaled
+    parameter by less than atol + rtol·|p| (``cfg``) — the step it would take next is then
+    (Gauss–Newton being quadratically convergent near a good fit) far below that. Returns p,
+    its residuals and Jacobian, the steps taken and :data:`SOLVED`, :data:`MAX_STEPS` or
+    :data:`FAILED` (the damping ran away: no step lowered the cost).
     """
-    eye = jnp.eye(n_par, dtype=dtype)
-
-    def linearise(p):
-        r, lin = jax.linearize(residuals, p)
-        return r, jax.vmap(lin, out_axes=1)(eye)
-
     def cost_of(r):
         c = jnp.sum(r * r)
         return jnp.where(jnp.isfinite(c), c, jnp.inf)
@@ -304,9 +299,9 @@ def fit_one(image, offset, pose0, s0, sign, code, mask, camera: Camera, cfg: Con
     saturation = None if camera.full_well is None else camera.full_well / camera.gain
     near, px, py, far = _near_pixels(x0, y0, th0, s0, cfg, dtype)
 
-    def coverage(x, y, th, s, sig):
+    def coverage(x, y, th, s, sig, jacobian=False):
         return coverage_at(code, Pose(x, y, th), s, sig, px, py, cfg.quadrature, cfg.reach,
-                           cfg.chunk)
+                           cfg.chunk, low=True, jacobian=jacobian)
 
     cov0 = jnp.zeros(crop.shape, dtype).at[near].set(sign * coverage(x0, y0, th0, s0, sig0))
     b0, c0 = _linear_levels(crop, mask, cov0, camera, dtype)
@@ -314,14 +309,32 @@ def fit_one(image, offset, pose0, s0, sign, code, mask, camera: Camera, cfg: Con
     start = (x0, y0, th0, s0, b0, c0, sig0, radius)
     data = (crop[near], inv_std[near], crop, inv_std * far)
 
-    def residuals(p):
+    def linearise(p):
+        """Residuals and their Jacobian in the scaled parameters (:func:`unpack`)."""
         img_near, w_near, img, w_far = data
         x, y, th, s, b, c, sig = unpack(p, start, cfg)
-        model = signal_levels(coverage(x, y, th, s, sig), b, c, sign, saturation)
+        cov, dcov = coverage(x, y, th, s, sig, jacobian=True)
+        model = signal_levels(cov, b, c, sign, saturation)
         bg = b if saturation is None else jnp.minimum(b, saturation)
-        return jnp.concatenate([w_near * (img_near - model), w_far * (img - bg)])
+        c0 = start[5]
+        # d(physical)/d(scaled): x, y, θ, s, σ; the levels' columns are b: c₀, c: c₀·cov
+        chain = jnp.stack([jnp.ones_like(x), jnp.ones_like(x), 1 / radius, s / radius,
+                           jnp.asarray(sig, dtype)])
+        dmodel = sign * c * dcov * chain[None, :]
+        dmodel = [dmodel[:, 0], dmodel[:, 1], dmodel[:, 2], dmodel[:, 3],
+                  jnp.full_like(cov, c0), sign * c0 * cov] + (
+                      [dmodel[:, 4]] if cfg.fit_psf else [])
+        free = jnp.ones_like(cov) if saturation is None else (
+            b + sign * c * cov < saturation).astype(dtype)
+        free_bg = jnp.ones((), dtype) if saturation is None else (b < saturation).astype(dtype)
+        zero_far = jnp.zeros_like(w_far)
+        jac_near = jnp.stack(dmodel, axis=-1) * (-w_near * free)[:, None]
+        jac_far = jnp.stack([zero_far] * 4 + [-w_far * c0 * free_bg] + [zero_far] * (
+            cfg.n_par - 5), axis=-1)
+        r = jnp.concatenate([w_near * (img_near - model), w_far * (img - bg)])
+        return r, jnp.concatenate([jac_near, jac_far])
 
-    p, r, jac, n_steps, result = levenberg_marquardt(residuals, cfg.n_par, dtype, cfg)
+    p, r, jac, n_steps, result = levenberg_marquardt(linearise, cfg.n_par, dtype, cfg)
     dof = jnp.maximum(jnp.sum(mask > 0) - cfg.n_par, 1)
     chi2, sd = _uncertainty(r, jac, dof, noiseless, cfg)
 

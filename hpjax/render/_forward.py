@@ -23,6 +23,7 @@ derivative.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 
@@ -85,6 +86,41 @@ def erf_and_gauss(z):
     return jnp.sign(z) * (1 - gauss * erfcx), gauss
 
 
+QUADRATURE_TOL = 1e-5
+"""Largest quadrature error (of the contrast) :func:`quadrature_order` allows."""
+
+
+@functools.lru_cache(maxsize=64)
+def aperture_error(order: int, psf_sigma: float) -> float:
+    """Largest error (of the contrast) of the ``order``-point Gauss–Legendre rule for the 1 px
+    aperture integral of a straight edge blurred by a Gaussian PSF of ``psf_sigma`` (px), over
+    edge offsets −4…4 px against the closed form (∫ erf = z·erf z + exp(−z²)/√π), doubled for
+    the two axes of the product rule. 3 points: 2.2e-6 at σ = 1 px, 7e-6 at 0.83 px."""
+    from scipy.special import erf
+
+    s = float(psf_sigma)
+    t = np.linspace(-4.0, 4.0, 8001)
+
+    def antiderivative(x):  # of ½ erfc(x/(√2 σ))
+        z = x / (math.sqrt(2) * s)
+        return 0.5 * x - 0.5 * (x * erf(z) + s * math.sqrt(2 / math.pi) * np.exp(-z * z))
+
+    exact = antiderivative(t + 0.5) - antiderivative(t - 0.5)
+    nodes, weights = gauss_legendre(order)
+    rule = sum(w * 0.5 * (1 - erf((t + x) / (math.sqrt(2) * s)))
+               for x, w in zip(nodes, weights, strict=True))
+    return 2 * float(np.max(np.abs(rule - exact)))
+
+
+def quadrature_order(psf_sigma: float, max_order: int, tol: float = QUADRATURE_TOL) -> int:
+    """The smallest Gauss–Legendre order ≤ ``max_order`` whose :func:`aperture_error` at PSF σ
+    ``psf_sigma`` (px, the smallest σ the model will see) is ≤ ``tol``; ``max_order`` if none."""
+    for order in range(1, int(max_order)):
+        if aperture_error(order, round(float(psf_sigma), 3)) <= tol:
+            return order
+    return int(max_order)
+
+
 def window_reach(code: HPCode, pixel_size, psf_sigma) -> float | None:
     """Reach R (modules) of the PSF around a pixel centre, or None for the whole grid.
 
@@ -119,17 +155,21 @@ def elements_per_pixel(codes, reaches, order: int, n_tangents: int = 0) -> int:
     return (m + 1) ** 2 + 6 * q * (m + 1) + 4 * q * n_tangents
 
 
-def _edges(a, lo, m: int, sigma_m):
+def _edges(low: bool, a, lo, m: int, sigma_m):
     """erf and its derivatives at the m module edges lo + j of each pixel's window, for nodes
     ``a`` (modules): three (..., m) arrays.
 
     E_j = erf(z_j), z_j = (lo + j − a)/(√2 σ); ∂E_j/∂a = −2 g_j/(√2 σ) and ∂E_j/∂σ = −2 z_j g_j/σ
-    with g = exp(−z²)/√π (σ in modules).
+    with g = exp(−z²)/√π (σ in modules). ``low``: z is formed in the nodes' dtype, the rest in
+    float32 (see :func:`code_coverage`).
     """
     dtype = a.dtype
     root2s = jnp.sqrt(jnp.asarray(2.0, dtype)) * sigma_m
     edges = lo.astype(dtype)[:, None] + jnp.arange(m, dtype=dtype)[None, :]
     z = (edges[:, None, :] - a[..., None]) / root2s
+    if low:
+        z, root2s, sigma_m = (jnp.asarray(v, jnp.float32) for v in (z, root2s, sigma_m))
+        dtype = jnp.float32
     e, gauss = erf_and_gauss(z)
     g = gauss * jnp.asarray(2 / math.sqrt(math.pi), dtype)
     return e, -g / root2s, -(z * g) / sigma_m
@@ -143,38 +183,47 @@ def _edge_weights(cells):
 
 
 def _edge_sum(e, d, const):
-    """½ Σ_j d_j·e_j + const over the last axis of ``e`` (P, Q, m); d (P, m), const (P,)."""
-    return 0.5 * jnp.einsum("psj,pj->ps", e, d) + const[:, None]
+    """½ Σ_j d_j·e_j + const over the last axis of ``e`` (P, Q, m); d (P, m), const (P,)
+    (in the dtype of ``e``)."""
+    return 0.5 * jnp.einsum("psj,pj->ps", e, d.astype(e.dtype)) + const.astype(e.dtype)[:, None]
 
 
-@jax.custom_jvp
-def _separable_nodes(a, b, sigma_m, lo_a, lo_b, da, db, ca, cb):
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def _separable_nodes(low, a, b, sigma_m, lo_a, lo_b, da, db, ca, cb):
     """Σ M[r, c]·B_r(b)·A_c(a) at nodes a, b (P, Q) (modules) for M = outer(f_b, f_a), as
     (Σ_c f_a,c·A_c)(Σ_r f_b,r·B_r). Each 1-D sum is ½ Σ_j d_j·erf(z_j) + c over the m edges
     from ``lo`` (P,) within reach, with d_j = f_{j−1} − f_j (P, m) and c (P,) = ½(the cell
     before the first edge + the cell after the last): the edges beyond reach have erf = ∓1."""
     m = da.shape[-1]
-    sa = _edge_sum(_edges(a, lo_a, m, sigma_m)[0], da, ca)
-    sb = _edge_sum(_edges(b, lo_b, m, sigma_m)[0], db, cb)
-    return sa * sb
+    sa = _edge_sum(_edges(low, a, lo_a, m, sigma_m)[0], da, ca)
+    sb = _edge_sum(_edges(low, b, lo_b, m, sigma_m)[0], db, cb)
+    return (sa * sb).astype(a.dtype)
 
 
-@_separable_nodes.defjvp
-def _separable_nodes_jvp(primals, tangents):
-    a, b, sigma_m, lo_a, lo_b, da, db, ca, cb = primals
-    ta, tb, tsigma = tangents[:3]  # the grid is not a differentiable input
+def _separable_parts(low, a, b, sigma_m, lo_a, lo_b, da, db, ca, cb):
+    """:func:`_separable_nodes` and its derivatives in a, b and σ (modules), each (P, Q)."""
     m = da.shape[-1]
-    ea, ea_a, ea_s = _edges(a, lo_a, m, sigma_m)
-    eb, eb_b, eb_s = _edges(b, lo_b, m, sigma_m)
+    ea, ea_a, ea_s = _edges(low, a, lo_a, m, sigma_m)
+    eb, eb_b, eb_s = _edges(low, b, lo_b, m, sigma_m)
     zero = jnp.zeros_like(ca)
     sa, sa_a, sa_s = _edge_sum(ea, da, ca), _edge_sum(ea_a, da, zero), _edge_sum(ea_s, da, zero)
     sb, sb_b, sb_s = _edge_sum(eb, db, cb), _edge_sum(eb_b, db, zero), _edge_sum(eb_s, db, zero)
-    return sa * sb, (sa_a * sb) * ta + (sa * sb_b) * tb + (sa_s * sb + sa * sb_s) * tsigma
+    dt = a.dtype
+    return tuple(v.astype(dt) for v in (sa * sb, sa_a * sb, sa * sb_b, sa_s * sb + sa * sb_s))
+
+
+@_separable_nodes.defjvp
+def _separable_nodes_jvp(low, primals, tangents):
+    ta, tb, tsigma = tangents[:3]  # the grid is not a differentiable input
+    out, g_a, g_b, g_s = _separable_parts(low, *primals)
+    return out, g_a * ta + g_b * tb + g_s * tsigma
 
 
 def _row_sums(ea, dc, cc):
-    """Per node and window row r: ½ Σ_j dc[r, j]·ea_j + cc[r] → (P, Q, m + 1)."""
-    return 0.5 * jnp.einsum("prj,psj->psr", dc, ea) + cc[:, None, :]
+    """Per node and window row r: ½ Σ_j dc[r, j]·ea_j + cc[r] → (P, Q, m + 1) (in the dtype
+    of ``ea``)."""
+    return (0.5 * jnp.einsum("prj,psj->psr", dc.astype(ea.dtype), ea)
+            + cc.astype(ea.dtype)[:, None, :])
 
 
 def _over_rows(rows, eb):
@@ -183,24 +232,22 @@ def _over_rows(rows, eb):
             + 0.5 * (rows[..., 0] + rows[..., -1]))
 
 
-@jax.custom_jvp
-def _grid_nodes(a, b, sigma_m, lo_a, lo_b, dc, cc):
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def _grid_nodes(low, a, b, sigma_m, lo_a, lo_b, dc, cc):
     """Σ M[r, c]·B_r(b)·A_c(a) at nodes a, b (P, Q) (modules) over each pixel's window: the
     m edges from ``lo_a``/``lo_b`` (P,) along each axis; ``dc`` (P, m + 1, m) and ``cc``
     (P, m + 1) are the column-edge weights and constants (as in :func:`_separable_nodes`) of
     the m + 1 window rows lo_b − 1 … lo_b + m − 1."""
     m = dc.shape[-1]
-    rows = _row_sums(_edges(a, lo_a, m, sigma_m)[0], dc, cc)
-    return _over_rows(rows, _edges(b, lo_b, m, sigma_m)[0])
+    rows = _row_sums(_edges(low, a, lo_a, m, sigma_m)[0], dc, cc)
+    return _over_rows(rows, _edges(low, b, lo_b, m, sigma_m)[0]).astype(a.dtype)
 
 
-@_grid_nodes.defjvp
-def _grid_nodes_jvp(primals, tangents):
-    a, b, sigma_m, lo_a, lo_b, dc, cc = primals
-    ta, tb, tsigma = tangents[:3]  # the grid is not a differentiable input
+def _grid_parts(low, a, b, sigma_m, lo_a, lo_b, dc, cc):
+    """:func:`_grid_nodes` and its derivatives in a, b and σ (modules), each (P, Q)."""
     m = dc.shape[-1]
-    ea, ea_a, ea_s = _edges(a, lo_a, m, sigma_m)
-    eb, eb_b, eb_s = _edges(b, lo_b, m, sigma_m)
+    ea, ea_a, ea_s = _edges(low, a, lo_a, m, sigma_m)
+    eb, eb_b, eb_s = _edges(low, b, lo_b, m, sigma_m)
     zero = jnp.zeros_like(cc)
     rows, rows_a, rows_s = _row_sums(ea, dc, cc), _row_sums(ea_a, dc, zero), _row_sums(ea_s, dc,
                                                                                       zero)
@@ -209,11 +256,18 @@ def _grid_nodes_jvp(primals, tangents):
     g_a = _over_rows(rows_a, eb)
     g_b = 0.5 * jnp.sum(diff * eb_b, axis=-1)
     g_s = _over_rows(rows_s, eb) + 0.5 * jnp.sum(diff * eb_s, axis=-1)
+    return tuple(v.astype(a.dtype) for v in (out, g_a, g_b, g_s))
+
+
+@_grid_nodes.defjvp
+def _grid_nodes_jvp(low, primals, tangents):
+    ta, tb, tsigma = tangents[:3]  # the grid is not a differentiable input
+    out, g_a, g_b, g_s = _grid_parts(low, *primals)
     return out, g_a * ta + g_b * tb + g_s * tsigma
 
 
 def code_coverage(code: HPCode, pose, pixel_size, psf_sigma, px, py, order: int,
-                  reach: float | None):
+                  reach: float | None, low: bool = False):
     """Pixel-integrated, PSF-blurred coverage (0…1) of one code at pixel centres (px, py).
 
     ``px, py`` are flat arrays (px) of the same shape; ``pose`` a scalar :class:`Pose`;
@@ -221,7 +275,22 @@ def code_coverage(code: HPCode, pose, pixel_size, psf_sigma, px, py, order: int,
     :func:`window_reach` (static). Differentiable in pose, pixel size, σ and the pixel centres,
     with the erf sums' derivatives in closed form (a forward-mode tangent costs a few
     multiplies per node, not a pass over the module edges); not in the module grid.
+
+    ``low``: the erf arguments z are formed in the pixels' dtype (the pose's resolution is
+    kept), the erf, exp and edge sums in float32: each node's value and derivatives are then
+    within ≈ 5e-7 (absolute, of a unit contrast) of the float64 ones, several times faster
+    (the fit's model, :func:`hpjax.refine`).
     """
+    kernel, args, _ = _node_setup(code, pose, pixel_size, psf_sigma, px, py, order, reach, low)
+    return kernel(*args[:-1]) @ args[-1]
+
+
+def _node_setup(code: HPCode, pose, pixel_size, psf_sigma, px, py, order: int,
+                reach: float | None, low: bool):
+    """The node kernel (:func:`_separable_nodes` or :func:`_grid_nodes`) of one code at pixel
+    centres (px, py), its arguments (nodes a, b (P, Q) in modules, σ in modules, window
+    starts and edge weights; the last, the quadrature weights (Q,), is not a kernel argument
+    but travels with them) and the geometry (cos θ, sin θ, modules per px) for the chain rule."""
     dtype = px.dtype
     n = code.n_modules
     scale = pixel_size / code.module_size  # modules per px
@@ -248,6 +317,7 @@ def code_coverage(code: HPCode, pose, pixel_size, psf_sigma, px, py, order: int,
     else:  # the first edge within reach, clipped where the code is out of reach anyway
         col0 = jnp.clip(jnp.ceil(a0 - reach).astype(jnp.int32), -m, n)
         row0 = jnp.clip(jnp.ceil(b0 - reach).astype(jnp.int32), -m, n)
+    geometry = (c, s, scale)
     factors = code.grid_factors()
     if factors is not None:  # M = outer(f_r, f_c): Σ M[r, c]·B_r·A_c = (Σ f_r·B_r)(Σ f_c·A_c)
 
@@ -256,15 +326,34 @@ def code_coverage(code: HPCode, pose, pixel_size, psf_sigma, px, py, order: int,
             return _edge_weights(fp[(lo + pad - 1)[:, None] + jnp.arange(m + 1)[None, :]])
 
         (da, ca), (db, cb) = weights(factors[1], col0), weights(factors[0], row0)
-        per_node = _separable_nodes(a, b, sigma_m, col0, row0, da, db, ca, cb)
-    else:
-        grid = jnp.pad(jnp.asarray(code.modules, dtype), pad)
-        span = jnp.arange(m + 1)
-        block = grid[(row0 + pad - 1)[:, None, None] + span[None, :, None],
-                     (col0 + pad - 1)[:, None, None] + span[None, None, :]]  # (P, m+1, m+1)
-        dc, cc = _edge_weights(block)
-        per_node = _grid_nodes(a, b, sigma_m, col0, row0, dc, cc)
-    return per_node @ wq
+        return (functools.partial(_separable_nodes, low),
+                (a, b, sigma_m, col0, row0, da, db, ca, cb, wq), geometry)
+    grid = jnp.pad(jnp.asarray(code.modules, dtype), pad)
+    span = jnp.arange(m + 1)
+    block = grid[(row0 + pad - 1)[:, None, None] + span[None, :, None],
+                 (col0 + pad - 1)[:, None, None] + span[None, None, :]]  # (P, m+1, m+1)
+    dc, cc = _edge_weights(block)
+    return functools.partial(_grid_nodes, low), (a, b, sigma_m, col0, row0, dc, cc, wq), geometry
+
+
+def coverage_jacobian(code: HPCode, pose, pixel_size, psf_sigma, px, py, order: int,
+                      reach: float | None, low: bool = False):
+    """:func:`code_coverage` (P,) and its derivatives (P, 5) in x, y (px), θ (rad), the pixel
+    size and σ (px), in closed form: one pass over the nodes, the chain rule through the node
+    coordinates done per pixel (∂a/∂x = −cos θ·k, ∂a/∂θ = b − N/2, ∂a/∂s = (a − N/2)/s, …,
+    k = modules per px), instead of one forward-mode tangent per parameter."""
+    kernel, args, (c, s, scale) = _node_setup(code, pose, pixel_size, psf_sigma, px, py, order,
+                                              reach, low)
+    parts = _separable_parts if kernel.func is _separable_nodes else _grid_parts
+    out, g_a, g_b, g_s = parts(low, *args[:-1])
+    a, b, sigma_m, wq = args[0], args[1], args[2], args[-1]
+    half = code.n_modules / 2
+    ga, gb, gs = g_a @ wq, g_b @ wq, g_s @ wq
+    d_theta = (g_a * (b - half) - g_b * (a - half)) @ wq
+    d_scale = (g_a * (a - half) + g_b * (b - half)) @ wq + sigma_m * gs
+    jac = jnp.stack([-scale * (c * ga - s * gb), -scale * (s * ga + c * gb), d_theta,
+                     d_scale / pixel_size, scale * gs], axis=-1)
+    return out @ wq, jac
 
 
 def scene_coverage(codes, poses, pixel_size, psf_sigma, shape, order, reaches, chunk: int):
@@ -302,18 +391,20 @@ def chunk_size(n_pix: int, order: int, codes, reaches, n_tangents: int = 0,
 
 
 def coverage_at(code: HPCode, pose, pixel_size, psf_sigma, px, py, order: int,
-                reach: float | None, chunk: int):
-    """:func:`code_coverage` at flat pixel centres ``px, py`` (px), ``chunk`` pixels at a time."""
+                reach: float | None, chunk: int, low: bool = False, jacobian: bool = False):
+    """:func:`code_coverage` at flat pixel centres ``px, py`` (px), ``chunk`` pixels at a time;
+    with ``jacobian``, :func:`coverage_jacobian` (the coverage and its (P, 5) derivatives)."""
+    fn = coverage_jacobian if jacobian else code_coverage
     n = px.shape[0]
     ch = min(int(chunk), n)
     n_chunks = -(-n // ch)
     if n_chunks == 1:
-        return code_coverage(code, pose, pixel_size, psf_sigma, px, py, order, reach)
+        return fn(code, pose, pixel_size, psf_sigma, px, py, order, reach, low)
     pad = n_chunks * ch - n
     xy = (jnp.pad(px, (0, pad)).reshape(n_chunks, ch), jnp.pad(py, (0, pad)).reshape(n_chunks, ch))
-    out = jax.lax.map(lambda a: code_coverage(code, pose, pixel_size, psf_sigma, a[0], a[1],
-                                              order, reach), xy)
-    return out.reshape(-1)[:n]
+    out = jax.lax.map(lambda a: fn(code, pose, pixel_size, psf_sigma, a[0], a[1], order, reach,
+                                   low), xy)
+    return jax.tree.map(lambda v: v.reshape(-1, *v.shape[2:])[:n], out)
 
 
 def signal_levels(coverage, background, contrast, sign, saturation=None):
