@@ -1,0 +1,70 @@
+"""The forward model's fast paths: erf, the closed-form Jacobian, the float32 sums, the
+quadrature order sized to the PSF."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy import special
+
+import hpjax
+from hpjax.render._forward import (
+    aperture_error,
+    code_coverage,
+    coverage_at,
+    coverage_jacobian,
+    erf_and_gauss,
+    noise_free_image,
+    quadrature_order,
+)
+
+
+def test_erf_matches_scipy():
+    z = np.concatenate([np.linspace(-9.0, 9.0, 200_001), [np.inf, -np.inf, 0.0, 35.0, -40.0]])
+    e, g = jax.jit(erf_and_gauss)(jnp.asarray(z))
+    np.testing.assert_allclose(np.asarray(e), special.erf(z), rtol=0, atol=1e-15)
+    np.testing.assert_allclose(np.asarray(g), np.exp(-z * z), rtol=1e-15, atol=0)
+    assert np.isnan(np.asarray(erf_and_gauss(jnp.asarray([np.nan]))[0])).all()
+
+
+@pytest.mark.parametrize("code", [hpjax.HPCode(17, 6.0, 1), hpjax.DotPatch(9, 5.0)])
+def test_closed_form_jacobian_is_autodiff(code):
+    """coverage_jacobian's (x, y, θ, s, σ) columns equal jacfwd of the coverage (float64), and
+    the float32 sums stay within 5e-7 (value) and 1e-6 (derivatives) of a unit contrast."""
+    yy, xx = np.mgrid[:48, :48]
+    px, py = jnp.asarray(xx.ravel(), float), jnp.asarray(yy.ravel(), float)
+    p0 = jnp.array([24.3, 23.6, 0.4, 1.01, 1.1])
+
+    def cov(p):
+        return code_coverage(code, hpjax.Pose(p[0], p[1], p[2]), p[3], p[4], px, py, 3, 2.25)
+
+    ref, ref_jac = jax.jit(cov)(p0), jax.jit(jax.jacfwd(cov))(p0)
+    pose = hpjax.Pose(p0[0], p0[1], p0[2])
+    val, jac = jax.jit(coverage_jacobian, static_argnums=(0, 6, 7))(code, pose, p0[3], p0[4],
+                                                                    px, py, 3, 2.25)
+    np.testing.assert_allclose(val, ref, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(jac, ref_jac, rtol=0, atol=1e-13 * float(jnp.abs(ref_jac).max()))
+    val32, jac32 = jax.jit(coverage_at, static_argnums=(0, 6, 7, 8, 9, 10))(
+        code, pose, p0[3], p0[4], px, py, 3, 2.25, 1000, True, True)  # in chunks too
+    assert float(jnp.abs(val32 - ref).max()) < 5e-7
+    assert float(jnp.abs(jac32 - ref_jac).max()) < 1e-6 * float(jnp.abs(ref_jac).max())
+
+
+def test_quadrature_order_meets_its_bound():
+    """The order chosen for σ = 1 px (fitted from 1/1.2 px) renders within 1e-5 of the contrast
+    of an 8-point rule; one order less would not."""
+    assert quadrature_order(1 / 1.2, 4) == 3 and quadrature_order(0.5, 4) == 4
+    assert aperture_error(2, 1 / 1.2) > 1e-5 >= aperture_error(3, 1 / 1.2)
+    code, pose = hpjax.HPCode(17, 6.0, 1), hpjax.Pose(24.3, 23.6, 0.4)
+
+    @functools.partial(jax.jit, static_argnums=0)
+    def image(order):
+        return noise_free_image((code,), (pose,), (48, 48), pixel_size=1.0, psf_sigma=1 / 1.2,
+                                background=0.0, contrast=1.0, sign=1.0, quadrature=order,
+                                reaches=(2.25,))
+
+    fine = image(8)
+    assert float(jnp.abs(image(3) - fine).max()) <= 1e-5
+    assert float(jnp.abs(image(2) - fine).max()) > 1e-5
