@@ -196,7 +196,7 @@ P = 17, 4–6 at P = 5 (40 poses); the poses differ from a 1e-3 fit by ≤ 5e-4 
 def ml_fit(image, start, cfg: Config, p: int):
     """Maximum-likelihood pose of a patch in a noisy snapshot: :func:`hpjax.refine_batch`.
 
-    Levenberg–Marquardt (optimistix) against the renderer — the forward model of
+    Levenberg–Marquardt against the renderer — the forward model of
     :func:`hpjax.crlb` — with the CRLB's parameters: x, y (px), θ (rad), the pixel size, the
     background and the contrast (DN); the PSF σ is fixed at the camera's. Residuals are divided
     by the noise std √(650² + 1/12) DN, so the least-squares solution is the Gaussian ML

@@ -1,7 +1,8 @@
 """``refine``: maximum-likelihood refinement of measured markers against the renderer.
 
 Each marker's pose (x, y, θ) and pixel size are fitted, with the background, contrast and PSF σ
-as nuisance parameters, by Levenberg–Marquardt (optimistix) on a square crop of the image around
+as nuisance parameters, by Levenberg–Marquardt (one closed-form Jacobian per step, the model's
+erf sums in float32) on a square crop of the image around
 the marker, against the forward model of :mod:`hpjax.render._forward` — the model
 :func:`hpjax.render_image` draws and :func:`hpjax.crlb` bounds (the compiled fit:
 :mod:`hpjax.estimate._refine_core`). For Gaussian noise this is the maximum-likelihood estimate,
@@ -49,8 +50,8 @@ __all__ = ["REFINE_STATUS", "RefineResult", "RefineStatus", "refine", "refine_ba
 
 
 def _fit_dtype(dtype):
-    """float64 when x64 is on (optimistix mixes its float64 damping into a float32 problem),
-    else float32 throughout."""
+    """float64 when x64 is on (the pose's resolution; the model's erf sums are float32 either
+    way), else float32 throughout."""
     if not jnp.issubdtype(dtype, jnp.floating) or jax.config.jax_enable_x64:
         return jnp.result_type(float)
     return dtype
@@ -98,7 +99,7 @@ def refine_batch(
     :func:`refine`, jit-compiled, usable inside ``jit``/``vmap``/``lax.map``.
 
     Each image shows ``code`` (any :class:`hpjax.HPCode`, :class:`hpjax.DotPatch` included) with
-    ``camera.polarity``; Levenberg–Marquardt (optimistix) fits x, y (px), θ (rad), the pixel
+    ``camera.polarity``; Levenberg–Marquardt fits x, y (px), θ (rad), the pixel
     size, the background and contrast (DN) and, when ``fit_psf``, the PSF σ (px) on the whole
     image, from the start ``pose``/``pixel_size``, minimising Σ ((image − model)/std)² (the
     Gaussian ML estimate; Kay 1993, ch. 7), exactly as :func:`refine` does on its crops: same
@@ -258,7 +259,7 @@ def refine(
 ) -> list[Marker]:
     """Maximum-likelihood refinement of markers' poses against the differentiable renderer.
 
-    For each marker with ``status == "ok"``, Levenberg–Marquardt (``optx.LevenbergMarquardt``)
+    For each marker with ``status == "ok"``, Levenberg–Marquardt
     fits x, y (px), θ (rad) and the pixel size (physical units per px), with the background,
     contrast (DN) and — when ``fit_psf`` — the PSF σ (px) as nuisance parameters, minimising
     Σ ((image − model)/std)² over a square crop around the marker (the code's bounding size at
@@ -280,16 +281,16 @@ def refine(
         the start model (fixed weights); unit weights when the camera has no noise — and the
         starting values of the nuisance parameters: ``psf_sigma`` (px); ``background`` and
         ``contrast`` (DN) are used only if the linear least-squares start from the crop fails.
-        ``quadrature`` is the model's pixel-integration order; ``full_well`` clips the model.
+        ``quadrature`` bounds the model's pixel-integration order (the smallest order within
+        1e-5 of the contrast at the PSF σ is used); ``full_well`` clips the model.
     fit_psf : fit the PSF σ (else it stays at ``camera.psf_sigma``).
     max_steps : LM step limit.
-    rtol, atol : optimistix's Cauchy termination tolerances, on the scaled parameters
-        (px-like) and on each normalised residual, floored at 10·√ε of the image dtype
-        (1.5e-7 in float64, 3.5e-3 in float32). The default 1e-5 stops about one Gauss–Newton
-        step after the pose is fixed to ≈ 1e-9 px; much smaller values (1e-10) ask for changes
-        below the float64 resolution of χ² on a noisy image, where LM's trust-region test only
-        sees rounding, so a converged fit then idles for 10–30 more steps (measured) before it
-        is allowed to terminate, without changing the result by more than 1e-9 px.
+    rtol, atol : the fit stops when a step changes every scaled parameter (px-like) by less
+        than atol + rtol·|value|; both floored at 10·√ε of the image dtype (1.5e-7 in float64,
+        3.5e-3 in float32). With the default 1e-5 a fit from a phase estimate (0.05 px off)
+        takes 3 steps on a noise-free image and 4 on a noisy one (bench/refine.py), the last
+        step below 1e-5 px: Gauss–Newton converges quadratically near the fit, so the pose is
+        then fixed far below that.
     throw : raise ``RuntimeError`` (host side, after the whole batch ran) when a fit ended
         with "max-steps", "non-finite", "failed" or "moved-too-far".
     codes : the layout of each marker (one per marker, None for "from the marker"), or one
