@@ -15,7 +15,6 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optimistix as optx
 from jaxtyping import Array, Float, Int
 
 from .._pose import Pose, wrap_angle
@@ -194,16 +193,13 @@ def _noise_weights(mu0, mask, camera: Camera):
     return mask / jnp.sqrt(var), noiseless
 
 
-def _uncertainty(residuals, p, data, dof, noiseless, cfg: Config):
-    """Reduced χ² and the Gauss–Newton standard errors of the scaled parameters (× √χ²_red
-    when the noise is unknown; NaN without ``cfg.std``)."""
-    dtype = p.dtype
-    if not cfg.std:
-        r = residuals(p, data)
-        return jnp.sum(r * r) / dof, jnp.full(cfg.n_par, jnp.nan, dtype)
-    r, lin = jax.linearize(lambda q: residuals(q, data), p)
+def _uncertainty(r, jac, dof, noiseless, cfg: Config):
+    """Reduced χ² and the Gauss–Newton standard errors of the scaled parameters from the
+    residuals ``r`` and Jacobian ``jac`` at the fit (× √χ²_red when the noise is unknown; NaN
+    without ``cfg.std``)."""
     chi2 = jnp.sum(r * r) / dof
-    jac = jax.vmap(lin, out_axes=1)(jnp.eye(cfg.n_par, dtype=dtype))
+    if not cfg.std:
+        return chi2, jnp.full(cfg.n_par, jnp.nan, r.dtype)
     fisher = jac.T @ jac
     d = jnp.sqrt(jnp.diagonal(fisher))
     cov = jnp.linalg.inv(fisher / (d[:, None] * d[None, :])) / (d[:, None] * d[None, :])
@@ -211,20 +207,69 @@ def _uncertainty(residuals, p, data, dof, noiseless, cfg: Config):
     return chi2, jnp.sqrt(jnp.diagonal(cov))
 
 
+SOLVED, MAX_STEPS, FAILED = 0, 1, 2
+"""Outcomes of :func:`levenberg_marquardt`."""
+
+
+def levenberg_marquardt(linearise, n_par: int, dtype, cfg: Config):
+    """Minimise Σ r(p)² from p = 0 by Levenberg–Marquardt with Marquardt's scaling (Madsen,
+    Nielsen & Tingleff, *Methods for non-linear least squares problems*, 2004, §3.2);
+    ``linearise(p)`` gives r(p) and its Jacobian (R, n_par).
+
+    Every trial point is linearised once (the model's closed-form Jacobian,
+    :func:`hpjax.render._forward.coverage_jacobian`), so an accepted trial brings its Jacobian
+    for the next step and the last one serves the standard errors: a fit costs one Jacobian
+    per step, no separate model evaluation. The fit stops when a step changes every scaled
+    parameter by less than atol + rtol·|p| (``cfg``) — the step it would take next is then
+    (Gauss–Newton being quadratically convergent near a good fit) far below that. Returns p,
+    its residuals and Jacobian, the steps taken and :data:`SOLVED`, :data:`MAX_STEPS` or
+    :data:`FAILED` (the damping ran away: no step lowered the cost).
+    """
+    def cost_of(r):
+        c = jnp.sum(r * r)
+        return jnp.where(jnp.isfinite(c), c, jnp.inf)
+
+    p0 = jnp.zeros(n_par, dtype)
+    r0, j0 = linearise(p0)
+    init = (p0, r0, j0, cost_of(r0), jnp.asarray(1e-3, dtype), jnp.asarray(0, jnp.int32),
+            jnp.asarray(False), jnp.asarray(False))
+
+    def cond(state):
+        *_, steps, done, failed = state
+        return (steps < cfg.max_steps) & ~done & ~failed
+
+    def body(state):
+        p, r, jac, cost, lam, steps, _, _ = state
+        h = jac.T @ jac
+        g = jac.T @ r
+        diag = jnp.maximum(jnp.diagonal(h), jnp.finfo(dtype).tiny)
+        step = jnp.linalg.solve(h + lam * jnp.diag(diag), -g)
+        q = p + step
+        rq, jq = linearise(q)
+        cq = cost_of(rq)
+        small = jnp.all(jnp.abs(step) <= cfg.atol + cfg.rtol * jnp.abs(q)) & jnp.isfinite(cq)
+        accept = (cq <= cost) | small
+        keep = lambda new, old: jnp.where(accept, new, old)
+        lam = jnp.where(accept, jnp.maximum(lam / 4, 1e-9), lam * 8)
+        return (keep(q, p), keep(rq, r), keep(jq, jac), keep(cq, cost), lam, steps + 1,
+                accept & small, lam > 1e12)
+
+    p, r, jac, _, _, steps, done, failed = jax.lax.while_loop(cond, body, init)
+    outcome = jnp.where(done, SOLVED, jnp.where(failed, FAILED, MAX_STEPS))
+    return p, r, jac, steps, outcome
+
+
 def _status(result, finite, moved, still, sd, chi2, noiseless, saturated, cfg: Config):
     """The :class:`RefineStatus` of a fit (the first that applies, most serious first)."""
     S = RefineStatus
-    status = S.where(result == optx.RESULTS.nonlinear_max_steps_reached, S.max_steps,
-                     S.converged)
+    status = S.where(result == MAX_STEPS, S.max_steps, S.converged)
     mismatch = ~noiseless & (chi2 > CHI2_MAX)
     status = S.where(mismatch, S.model_mismatch, status)
     status = S.where(still, S.not_moved, status)
     if cfg.std:
         status = S.where(jnp.maximum(sd[0], sd[1]) > NOISE_LIMIT, S.noise_dominated, status)
     status = S.where(saturated, S.saturated, status)
-    solver_failed = (result != optx.RESULTS.successful) & (
-        result != optx.RESULTS.nonlinear_max_steps_reached)
-    status = S.where(solver_failed, S.failed, status)
+    status = S.where(result == FAILED, S.failed, status)
     status = S.where(moved > MAX_MOVE, S.moved_too_far, status)
     return S.where(finite, status, S.non_finite)
 
@@ -254,9 +299,9 @@ def fit_one(image, offset, pose0, s0, sign, code, mask, camera: Camera, cfg: Con
     saturation = None if camera.full_well is None else camera.full_well / camera.gain
     near, px, py, far = _near_pixels(x0, y0, th0, s0, cfg, dtype)
 
-    def coverage(x, y, th, s, sig):
+    def coverage(x, y, th, s, sig, jacobian=False):
         return coverage_at(code, Pose(x, y, th), s, sig, px, py, cfg.quadrature, cfg.reach,
-                           cfg.chunk)
+                           cfg.chunk, low=True, jacobian=jacobian)
 
     cov0 = jnp.zeros(crop.shape, dtype).at[near].set(sign * coverage(x0, y0, th0, s0, sig0))
     b0, c0 = _linear_levels(crop, mask, cov0, camera, dtype)
@@ -264,19 +309,34 @@ def fit_one(image, offset, pose0, s0, sign, code, mask, camera: Camera, cfg: Con
     start = (x0, y0, th0, s0, b0, c0, sig0, radius)
     data = (crop[near], inv_std[near], crop, inv_std * far)
 
-    def residuals(p, args):
-        img_near, w_near, img, w_far = args
+    def linearise(p):
+        """Residuals and their Jacobian in the scaled parameters (:func:`unpack`)."""
+        img_near, w_near, img, w_far = data
         x, y, th, s, b, c, sig = unpack(p, start, cfg)
-        model = signal_levels(coverage(x, y, th, s, sig), b, c, sign, saturation)
+        cov, dcov = coverage(x, y, th, s, sig, jacobian=True)
+        model = signal_levels(cov, b, c, sign, saturation)
         bg = b if saturation is None else jnp.minimum(b, saturation)
-        return jnp.concatenate([w_near * (img_near - model), w_far * (img - bg)])
+        c0 = start[5]
+        # d(physical)/d(scaled): x, y, θ, s, σ; the levels' columns are b: c₀, c: c₀·cov
+        chain = jnp.stack([jnp.ones_like(x), jnp.ones_like(x), 1 / radius, s / radius,
+                           jnp.asarray(sig, dtype)])
+        dmodel = sign * c * dcov * chain[None, :]
+        dmodel = [dmodel[:, 0], dmodel[:, 1], dmodel[:, 2], dmodel[:, 3],
+                  jnp.full_like(cov, c0), sign * c0 * cov] + (
+                      [dmodel[:, 4]] if cfg.fit_psf else [])
+        free = jnp.ones_like(cov) if saturation is None else (
+            b + sign * c * cov < saturation).astype(dtype)
+        free_bg = jnp.ones((), dtype) if saturation is None else (b < saturation).astype(dtype)
+        zero_far = jnp.zeros_like(w_far)
+        jac_near = jnp.stack(dmodel, axis=-1) * (-w_near * free)[:, None]
+        jac_far = jnp.stack([zero_far] * 4 + [-w_far * c0 * free_bg] + [zero_far] * (
+            cfg.n_par - 5), axis=-1)
+        r = jnp.concatenate([w_near * (img_near - model), w_far * (img - bg)])
+        return r, jnp.concatenate([jac_near, jac_far])
 
-    solver = optx.LevenbergMarquardt(rtol=cfg.rtol, atol=cfg.atol)
-    sol = optx.least_squares(residuals, solver, jnp.zeros(cfg.n_par, dtype), args=data,
-                             max_steps=cfg.max_steps, throw=False)
-    p = sol.value
+    p, r, jac, n_steps, result = levenberg_marquardt(linearise, cfg.n_par, dtype, cfg)
     dof = jnp.maximum(jnp.sum(mask > 0) - cfg.n_par, 1)
-    chi2, sd = _uncertainty(residuals, p, data, dof, noiseless, cfg)
+    chi2, sd = _uncertainty(r, jac, dof, noiseless, cfg)
 
     x, y, th, s, b, c, sig = unpack(p, start, cfg)
     moved = jnp.max(jnp.linalg.norm(corners(x, y, th, s, half) - corners(x0, y0, th0, s0, half),
@@ -288,14 +348,14 @@ def fit_one(image, offset, pose0, s0, sign, code, mask, camera: Camera, cfg: Con
         top = plateau((crop >= cfg.full_scale - 0.5).reshape(cfg.crop)).reshape(-1)
         sat_frac = jnp.sum(in_code & top[near]) / jnp.maximum(jnp.sum(in_code), 1)
     finite = jnp.all(jnp.isfinite(p)) & jnp.isfinite(chi2) & enough
-    status = _status(sol.result, finite, moved, jnp.all(p == 0), sd, chi2, noiseless,
+    status = _status(result, finite, moved, jnp.all(p == 0), sd, chi2, noiseless,
                      sat_frac > SATURATED_FRACTION, cfg)
     keep = (status == RefineStatus.converged) | (status == RefineStatus.max_steps)
     out = jnp.stack([x + offset[1].astype(dtype), y + offset[0].astype(dtype), th, s, b, c,
                      jnp.asarray(sig, dtype)])
     out = jnp.where(keep, out, jnp.stack([pose0[0], pose0[1], th0, s0, b0, c0, sig0]))
     std = jnp.stack([sd[0], sd[1], sd[2] / radius, s * sd[3] / radius])
-    return (out, sol.stats["num_steps"], status._value.astype(jnp.int32), chi2, moved, std,
+    return (out, n_steps, status._value.astype(jnp.int32), chi2, moved, std,
             sat_frac)
 
 
