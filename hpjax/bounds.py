@@ -245,14 +245,18 @@ def _jacobian_one(codes, poses, geometry, shape, sign, quadrature, nuisance, rea
 _jacobian_jit = eqx.filter_jit(_jacobian_one)
 
 
-def _weighted_fisher(mu, jac, camera: Camera, noise: str, quantization: bool):
-    """Jᵀ W J for the diagonal Gaussian noise of ``camera`` (batch axes first)."""
+def _weighted_fisher(mu, jac, camera: Camera, noise: str, quantization: bool,
+                     pixel_weights=None):
+    """Jᵀ W J for the diagonal Gaussian noise of ``camera`` (batch axes first); each pixel's
+    information times its ``pixel_weights`` entry (flat, batch axes first) when given."""
     var = pixel_variance(mu, camera, noise, quantization)
     weight = 1.0 / var
     if noise == "gaussian":
         # ½ tr(Σ⁻¹ ∂_j Σ Σ⁻¹ ∂_k Σ) with ∂v = ∂μ/gain where the signal is positive
         dv = jnp.where(mu > 0, 1.0 / camera.gain, 0.0)
         weight = weight + 0.5 * (dv / var) ** 2
+    if pixel_weights is not None:
+        weight = weight * pixel_weights
     fisher = jnp.einsum("...np,...n,...nq->...pq", jac, weight, jac)
     return 0.5 * (fisher + jnp.swapaxes(fisher, -1, -2))
 
@@ -266,6 +270,7 @@ def crlb(
     noise: str = "auto",
     which: int = 0,
     quantization: bool = True,
+    pixel_weights=None,
 ) -> CRLB:
     """Cramér–Rao lower bound of the std of a code's pose (x, y, θ) for an imaging model.
 
@@ -297,6 +302,11 @@ def crlb(
     which : index of the code whose pose comes first (in a scene).
     quantization : add the rounding variance 1/12 DN² when ``camera.bits`` is set (an additive
         uniform-noise model, valid when the other noise std is ≳ 0.5 DN).
+    pixel_weights : None (every pixel), or weights w_i ≥ 0 of the pixels, shape
+        ``camera.shape`` (H, W) or, for a batch of poses, (*batch, H, W): pixel i's
+        information is multiplied by w_i, F = Σ_i w_i (its term above). 0/1 weights give the
+        bound of an estimator that sees only the pixels of weight 1 (e.g. a code's periodic
+        area, finders and background left out). The parameters stay those of the whole model.
 
     Returns
     -------
@@ -358,11 +368,30 @@ def crlb(
                    for p in poses]
         # the same compiled function as under a user's jax.vmap over poses
         mu, jac = jax.vmap(lambda ps: _jacobian_jit(codes, ps, geometry, *static))(batched)
-    fisher = _weighted_fisher(mu, jac[..., perm], camera, noise, quantization)
+    weights = _pixel_weights(pixel_weights, tuple(camera.shape), batch)
+    fisher = _weighted_fisher(mu, jac[..., perm], camera, noise, quantization, weights)
     std = jnp.sqrt(jnp.diagonal(_inverse(fisher), axis1=-2, axis2=-1))
     if batch == ():
         _check_bound(std, names, camera)
     return CRLB(std=std, fisher=fisher, names=names, noise=noise)
+
+
+def _pixel_weights(weights, shape: tuple[int, int], batch: tuple[int, ...]):
+    """``pixel_weights`` as a flat (*batch, H·W) or (H·W,) array; ValueError for a wrong shape
+    or (concrete) negative or non-finite weights."""
+    if weights is None:
+        return None
+    w = jnp.asarray(weights)
+    if not jnp.issubdtype(w.dtype, jnp.floating):
+        w = w.astype(float)
+    if w.shape[-2:] != shape or w.shape[:-2] not in ((), batch):
+        want = f"{shape}" + (f" or {batch + shape}" if batch else "")
+        raise ValueError(f"pixel_weights has shape {w.shape}; expected {want} (camera.shape, "
+                         "batch axes first)")
+    v = concrete(w)
+    if v is not None and not (np.all(np.isfinite(v)) and np.all(v >= 0)):
+        raise ValueError("pixel_weights must be finite and ≥ 0")
+    return jnp.broadcast_to(w, batch + shape).reshape(*batch, -1)
 
 
 def _check_bound(std, names, camera: Camera) -> None:

@@ -192,6 +192,55 @@ def test_float32():
     np.testing.assert_allclose(b.std, crlb(CODE, POSE, CAM).std, rtol=1e-3)
 
 
+def _fd_jacobian(cam, p0, steps):
+    """Central differences of the public renderer in (x, y, θ, pixel_size, background,
+    contrast): (pixels, 6), an independent Jacobian."""
+    def image(p):
+        c = dataclasses.replace(cam, pixel_size=p[3], background=p[4], contrast=p[5])
+        return np.asarray(hpjax.render_image(CODE, hpjax.Pose(p[0], p[1], p[2]), c)).ravel()
+
+    cols = []
+    for j, h in enumerate(steps):
+        e = np.zeros(6)
+        e[j] = h
+        cols.append((image(p0 + e) - image(p0 - e)) / (2 * h))
+    return np.stack(cols, axis=1)
+
+
+def test_pixel_weights():
+    """Weights all ones: the plain bound; 0/1 weights: the Fisher information of the weighted
+    pixels alone (against finite differences of the renderer on those pixels); F(w) + F(1 − w)
+    = F; a batch with its own weights per pose; bad weights raise."""
+    plain = crlb(CODE, POSE, CAM)
+    ones = crlb(CODE, POSE, CAM, pixel_weights=np.ones((80, 80)))
+    np.testing.assert_allclose(ones.std, plain.std, rtol=1e-12)
+    np.testing.assert_allclose(ones.fisher, plain.fisher, rtol=1e-12)
+    right = np.zeros((80, 80))
+    right[:, 40:] = 1.0
+    half = crlb(CODE, POSE, CAM, pixel_weights=right)
+    jac = _fd_jacobian(CAM, np.array([40.3, 39.6, 0.1, 1.0, 0.2, 0.6]),
+                       np.array([1e-3, 1e-3, 1e-4, 1e-4, 1e-2, 1e-2]))
+    keep = right.ravel() > 0
+    f_fd = jac[keep].T @ jac[keep] / 0.02**2
+    _assert_same_fisher(half.fisher, f_fd, atol=2e-5)
+    assert np.all(np.asarray(half.std[:3]) > 1.3 * np.asarray(plain.std[:3]))  # half the code
+    other = crlb(CODE, POSE, CAM, pixel_weights=1.0 - right)
+    _assert_same_fisher(np.asarray(half.fisher) + np.asarray(other.fisher), plain.fisher,
+                        atol=1e-12)
+    # a batch of poses, one weight map each (and one map for all)
+    xs = jnp.array([40.3, 40.6])
+    poses = hpjax.Pose(xs, jnp.full(2, 39.6), 0.1)
+    both = crlb(CODE, poses, CAM, pixel_weights=np.stack([right, np.ones((80, 80))]))
+    np.testing.assert_allclose(both.std[0], half.std, rtol=1e-10)
+    np.testing.assert_allclose(both.std[1], crlb(CODE, hpjax.Pose(40.6, 39.6, 0.1), CAM).std,
+                               rtol=1e-10)
+    shared = crlb(CODE, poses, CAM, pixel_weights=right)
+    np.testing.assert_allclose(shared.std[0], half.std, rtol=1e-10)
+    for bad in (np.ones((80, 79)), np.ones((3, 80, 80)), -right, right * np.nan):
+        with pytest.raises(ValueError, match="pixel_weights"):
+            crlb(CODE, POSE if bad.ndim == 2 else poses, CAM, pixel_weights=bad)
+
+
 # ------------------------------------------------------------------------------------------
 # Monte Carlo: refine's ML estimate against the bound
 # ------------------------------------------------------------------------------------------
