@@ -7,7 +7,7 @@ the summary. Run one with :func:`run`, ``hpjax study NAME`` or ``python -m hpjax
 
 >>> import hpjax_studies
 >>> sorted(hpjax_studies.available())  # doctest: +SKIP
-['assembly', 'calibration', 'compression', 'methods', 'noise', 'sizing']
+['assembly', 'calibration', 'compression', 'efficiency', 'methods', 'noise', 'sizing']
 >>> hpjax_studies.run("noise", quick=True, out="results")  # doctest: +SKIP
 
 Importing this package is cheap: the study modules (and JAX) load only in :func:`run`.
@@ -41,6 +41,8 @@ _STUDIES = (
               "sensor (André et al., T-ASE 2022)", 20.0),
     StudyInfo("compression", "Transverse compression of a single fibre with the CT-joint sensor "
               "(André et al., T-ASE 2022)", 16.0),
+    StudyInfo("efficiency", "Efficiency of detect and refine against the Cramér–Rao bound over "
+              "code designs (N, pixel period)", 60.0),
     StudyInfo("methods", "Finder edges, centroid and phase on a nm square signal "
               "(André et al., T-ASE 2022, Fig. 5)", 58.0),
     StudyInfo("noise", "Static noise, linearity and resolution of the phase method "

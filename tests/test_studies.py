@@ -18,8 +18,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import hpjax
 import hpjax_studies
-from hpjax_studies import methods, noise, sizing
+from hpjax_studies import efficiency, methods, noise, sizing
 
 
 def _rows(path):
@@ -57,8 +58,8 @@ def test_registry_lists_every_study():
     modules = {m.name for m in pkgutil.iter_modules([str(pkg)]) if not m.name.startswith("_")
                and "\ndef main(" in (pkg / f"{m.name}.py").read_text()}
     studies = hpjax_studies.available()
-    assert set(studies) == modules == {"assembly", "calibration", "compression", "methods",
-                                       "noise", "sizing"}
+    assert set(studies) == modules == {"assembly", "calibration", "compression", "efficiency",
+                                       "methods", "noise", "sizing"}
     for name, info in studies.items():
         assert info.name == name and info.summary and "\n" not in info.summary
         assert 0 < info.quick_seconds <= 600
@@ -250,6 +251,55 @@ def test_sizing_full(tmp_path):
                                                   1.8 if ax == "theta" else 1.4)]
     assert not missed, f"efficiency targets missed (count, condition, axis, ratio): {missed}"
     assert all(int(row[p, "refined"]["n"]) >= 400 for p in periods if (p, "refined") in row)
+
+
+# -- efficiency map ---------------------------------------------------------------------------
+def test_efficiency_geometry():
+    """Image sizes; the cells beyond detect's largest snapshot; the periodic-area weights: at
+    one pixel per module, the modules of the periodic area less the ID row."""
+    assert efficiency.image_side(33, 8.0) == 224 and efficiency.image_side(41, 32.0) == 1008
+    cfg = efficiency.Config()
+    assert "1024 px" in efficiency.impossible(cfg, 33, 48.0)
+    assert efficiency.impossible(cfg, 41, 32.0) == efficiency.impossible(cfg, 25, 48.0) == ""
+    code = hpjax.HPCode(17, 2.0)  # 1 px modules
+    w = efficiency.periodic_weights(code, hpjax.Pose(15.0, 15.0, 0.0), (31, 31))  # code: 7…23
+    assert set(np.unique(w)) == {0.0, 1.0}
+    # 17² − 3 finder blocks of 8² = 97 periodic modules, less the one in the ID row
+    assert w.sum() == code.periodic_mask()[1:].sum() == 96
+    assert w[15, 15] == 1 and w[7, 15] == 0 and w[10, 10] == 0 and w[20, 20] == 1
+    assert w[:7].sum() == w[:, :7].sum() == w[24:].sum() == 0  # background
+    # rotated by π/2 about the centre: the same count (module centres stay on pixel centres)
+    turned = efficiency.periodic_weights(code, hpjax.Pose(15.0, 15.0, np.pi / 2), (31, 31))
+    assert turned.sum() == 96 and turned[15, 23] == 0 and turned[15, 7] == 1  # ID row: right
+    assert turned[10, 20] == 0 and turned[20, 10] == 1  # finder, plain corner
+
+
+@pytest.fixture(scope="module")
+def efficiency_quick(tmp_path_factory):
+    return _quick(tmp_path_factory, "efficiency")
+
+
+def test_efficiency_quick(efficiency_quick):
+    """N = 33 at 8 px, 16 frames, 8 refined: every frame detected and refined; detect and
+    refine within the sampling spread of a std from 16 and 8 frames about their measured
+    efficiency (nothing beats the bound by more than noise); the confined bound above the
+    full one; the cell beyond detect's largest snapshot reported, not measured."""
+    paths, rows = efficiency_quick
+    assert [p.name for p in paths] == ["efficiency.csv", "efficiency.png"]
+    assert all(p.stat().st_size > 10_000 for p in paths[1:])
+    row = {(int(r["n_modules"]), _f(r["pixel_period_px"])): r for r in rows}
+    r = row[33, 8.0]
+    assert int(r["n_detected"]) == 16 and int(r["n_refined"]) == int(r["n_refine"]) == 8
+    assert r["note"] == "" and "650 DN" in r["condition"]
+    for ax in ("x", "y", "theta"):
+        # a std from 16 frames: 1 % quantiles × 0.59 … 1.43; from 8: × 0.42 … 1.63
+        assert 0.6 <= _f(r[f"detect_ratio_{ax}"]) <= 2.2, (ax, r[f"detect_ratio_{ax}"])
+        assert 0.45 <= _f(r[f"refine_ratio_{ax}"]) <= 1.65, (ax, r[f"refine_ratio_{ax}"])
+        assert 1.0 < _f(r[f"confined_ratio_{ax}"]) < 1.6, (ax, r[f"confined_ratio_{ax}"])
+        assert abs(_f(r[f"detect_bias_{ax}"])) < 3 * _f(r[f"detect_std_{ax}"]) / 4  # σ/√16
+    assert 0.01 < _f(r["crlb_x_px"]) < 0.02 and 0.01 < _f(r["crlb_y_px"]) < 0.02
+    far = row[41, 48.0]
+    assert "1024 px" in far["note"] and far["detect_ratio_x"] == "" and far["crlb_x_px"] == ""
 
 
 # -- design optimisation notebook ------------------------------------------------------------
