@@ -42,7 +42,7 @@ _STUDIES = (
     StudyInfo("compression", "Transverse compression of a single fibre with the CT-joint sensor "
               "(André et al., T-ASE 2022)", 16.0),
     StudyInfo("efficiency", "Efficiency of detect and refine against the Cramér–Rao bound over "
-              "code designs (N, pixel period)", 60.0),
+              "code designs (N, pixel period)", 52.0),
     StudyInfo("methods", "Finder edges, centroid and phase on a nm square signal "
               "(André et al., T-ASE 2022, Fig. 5)", 58.0),
     StudyInfo("noise", "Static noise, linearity and resolution of the phase method "

@@ -292,9 +292,10 @@ def test_efficiency_quick(efficiency_quick):
     assert int(r["n_detected"]) == 16 and int(r["n_refined"]) == int(r["n_refine"]) == 8
     assert r["note"] == "" and "650 DN" in r["condition"]
     for ax in ("x", "y", "theta"):
-        # a std from 16 frames: 1 % quantiles × 0.59 … 1.43; from 8: × 0.42 … 1.63
-        assert 0.6 <= _f(r[f"detect_ratio_{ax}"]) <= 2.2, (ax, r[f"detect_ratio_{ax}"])
-        assert 0.45 <= _f(r[f"refine_ratio_{ax}"]) <= 1.65, (ax, r[f"refine_ratio_{ax}"])
+        # a std from 16 frames lies within × 0.48 … 1.59 of the true one (0.1 % quantiles),
+        # from 8 within × 0.29 … 1.86; detect here: 1.3–1.7 × the bound (40 frames)
+        assert 0.5 <= _f(r[f"detect_ratio_{ax}"]) <= 2.7, (ax, r[f"detect_ratio_{ax}"])
+        assert 0.3 <= _f(r[f"refine_ratio_{ax}"]) <= 1.9, (ax, r[f"refine_ratio_{ax}"])
         assert 1.0 < _f(r[f"confined_ratio_{ax}"]) < 1.6, (ax, r[f"confined_ratio_{ax}"])
         assert abs(_f(r[f"detect_bias_{ax}"])) < 3 * _f(r[f"detect_std_{ax}"]) / 4  # σ/√16
     assert 0.01 < _f(r["crlb_x_px"]) < 0.02 and 0.01 < _f(r["crlb_y_px"]) < 0.02
