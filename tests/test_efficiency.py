@@ -1,7 +1,7 @@
 """Acceptance of the efficiency map (slow: ``pytest -m slow``): on every design N ≥ 17 with a
 pixel period of 5–32 px, detect within 1.3× the CRLB in x, y and 1.5× in θ, refine within
 1.05× in x, y, θ (200 frames a cell, every one refined: a std from 200 frames is known to
-± 5 %)."""
+± 5 %). Hours on 2 CPU cores."""
 
 import pytest
 
@@ -12,9 +12,9 @@ CELLS = tuple((n, p) for n in (17, 21, 25, 33, 41) for p in (5.0, 8.0, 12.0, 16.
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=False, reason=(
-    "measured on the partial map (40 frames a cell, 8 refined, studies/README.md): the phase "
-    "estimate alone is far from the bound on most designs away from N = 33 at 8 px, e.g. "
-    "detect/CRLB θ 1.68 at N = 33, 8 px; x, y 2.1–3.2 at N = 17 (8 and 24 px)"))
+    "measured on 13 of these 30 designs (40 frames, 8 refined; studies/README.md): detect is "
+    "over the θ bar on all (1.53–2.44) and over the x, y bar on all but N = 33 at 12, 16 px and "
+    "N = 41 at 12 px (N = 17: 2.5–7.0); refine from 8 frames (0.4–1.6) cannot tell 1.05"))
 def test_efficiency_map_acceptance():
     cfg = efficiency.Config(cells=CELLS, n_frames=200, n_refine=200)
     rows = efficiency.table(efficiency.run(cfg))
