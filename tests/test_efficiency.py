@@ -12,8 +12,9 @@ CELLS = tuple((n, p) for n in (17, 21, 25, 33, 41) for p in (5.0, 8.0, 12.0, 16.
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=False, reason=(
-    "measured on 13 of these 30 designs (40 frames, 8 refined; studies/README.md): detect is "
-    "over the θ bar on all (1.53–2.44) and over the x, y bar on all but N = 33 at 12, 16 px and "
+    "measured on 18 of these 30 designs (40 frames, 8 refined; studies/README.md): at 5 px "
+    "(N = 17, 21, 25) detect finds the code in at most 1 of 40 frames; elsewhere it is over "
+    "the θ bar on all (1.53–2.44) and over the x, y bar on all but N = 33 at 12, 16 px and "
     "N = 41 at 12 px (N = 17: 2.5–7.0); refine from 8 frames (0.4–1.6) cannot tell 1.05"))
 def test_efficiency_map_acceptance():
     cfg = efficiency.Config(cells=CELLS, n_frames=200, n_refine=200)
