@@ -299,7 +299,8 @@ _jacobian_jit = eqx.filter_jit(_jacobian_one)
 
 
 def _weighted_fisher(mu, jac, counts, camera: Camera, noise: str, quantization: bool):
-    """Σ counts·Jᵀ W J for the diagonal Gaussian noise of ``camera`` (batch axes first)."""
+    """Σ_i counts_i·(Jᵀ W J)_i for the diagonal Gaussian noise of ``camera`` (batch axes
+    first): ``counts`` is each entry's pixel count (window path) times its ``pixel_weights``."""
     var = pixel_variance(mu, camera, noise, quantization)
     weight = 1.0 / var
     if noise == "gaussian":
@@ -319,6 +320,7 @@ def crlb(
     noise: str = "auto",
     which: int = 0,
     quantization: bool = True,
+    pixel_weights=None,
 ) -> CRLB:
     """Cramér–Rao lower bound of the std of a code's pose (x, y, θ) for an imaging model.
 
@@ -350,6 +352,11 @@ def crlb(
     which : index of the code whose pose comes first (in a scene).
     quantization : add the rounding variance 1/12 DN² when ``camera.bits`` is set (an additive
         uniform-noise model, valid when the other noise std is ≳ 0.5 DN).
+    pixel_weights : None (every pixel), or weights w_i ≥ 0 of the pixels, shape
+        ``camera.shape`` (H, W) or, for a batch of poses, (*batch, H, W): pixel i's
+        information is multiplied by w_i, F = Σ_i w_i (its term above). 0/1 weights give the
+        bound of an estimator that sees only the pixels of weight 1 (e.g. a code's periodic
+        area, finders and background left out). The parameters stay those of the whole model.
 
     Returns
     -------
@@ -401,7 +408,9 @@ def crlb(
     geometry = dict(
         pixel_size=camera.pixel_size, psf_sigma=camera.psf_sigma, background=camera.background,
         contrast=camera.contrast, saturation=saturation_level(camera))
-    window = _code_window(codes[0], camera, reaches[0]) if len(codes) == 1 else None
+    # one code: its window (pixel weights: every pixel, each with its own weight)
+    window = (_code_window(codes[0], camera, reaches[0])
+              if len(codes) == 1 and pixel_weights is None else None)
     static = (tuple(camera.shape), camera.sign, camera.quadrature, nuisance, reaches, window)
     if batch == ():
         # arrays, not Python floats: filter_jit would make floats static (a compile per pose)
@@ -413,11 +422,32 @@ def crlb(
         # the same compiled function as under a user's jax.vmap over poses
         mu, jac, counts = jax.vmap(
             lambda ps: _jacobian_jit(codes, ps, geometry, *static))(batched)
+    weights = _pixel_weights(pixel_weights, tuple(camera.shape), batch)
+    if weights is not None:  # the whole-image path: counts are ones, one per pixel
+        counts = counts * weights
     fisher = _weighted_fisher(mu, jac[..., perm], counts, camera, noise, quantization)
     std = jnp.sqrt(jnp.diagonal(_inverse(fisher), axis1=-2, axis2=-1))
     if batch == ():
         _check_bound(std, names, camera)
     return CRLB(std=std, fisher=fisher, names=names, noise=noise)
+
+
+def _pixel_weights(weights, shape: tuple[int, int], batch: tuple[int, ...]):
+    """``pixel_weights`` as a flat (*batch, H·W) or (H·W,) array; ValueError for a wrong shape
+    or (concrete) negative or non-finite weights."""
+    if weights is None:
+        return None
+    w = jnp.asarray(weights)
+    if not jnp.issubdtype(w.dtype, jnp.floating):
+        w = w.astype(float)
+    if w.shape[-2:] != shape or w.shape[:-2] not in ((), batch):
+        want = f"{shape}" + (f" or {batch + shape}" if batch else "")
+        raise ValueError(f"pixel_weights has shape {w.shape}; expected {want} (camera.shape, "
+                         "batch axes first)")
+    v = concrete(w)
+    if v is not None and not (np.all(np.isfinite(v)) and np.all(v >= 0)):
+        raise ValueError("pixel_weights must be finite and ≥ 0")
+    return jnp.broadcast_to(w, batch + shape).reshape(*batch, -1)
 
 
 def _check_bound(std, names, camera: Camera) -> None:
