@@ -164,6 +164,10 @@ def test_two_code_scene_one_compilation():
     # start pixel sizes a little different (as estimated frame by frame): same compilation
     run([hpjax.Pose(32.0, 36.2, 0.04), hpjax.Pose(95.2, 35.8, -0.07)], ds=1.3e-3)
     assert _TRACES[0] == before + 1
+    # other angles (the crop is the code's diagonal): same compilation
+    out = run([hpjax.Pose(32.1, 36.0, 0.1), hpjax.Pose(95.3, 35.9, -0.09)])
+    assert _TRACES[0] == before + 1
+    assert all(mk.quality["refine_status"] == "converged" for mk in out)
 
 
 def test_unknown_id_is_masked():

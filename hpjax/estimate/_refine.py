@@ -262,8 +262,8 @@ def refine(
     For each marker with ``status == "ok"``, Levenberg–Marquardt
     fits x, y (px), θ (rad) and the pixel size (physical units per px), with the background,
     contrast (DN) and — when ``fit_psf`` — the PSF σ (px) as nuisance parameters, minimising
-    Σ ((image − model)/std)² over a square crop around the marker (the code's bounding size at
-    its angle + a PSF margin, the same static size for every marker of a batch). The model is
+    Σ ((image − model)/std)² over a square crop around the marker (the code's diagonal
+    + a PSF margin, the same static size for every marker of a batch and at any angle). The model is
     rendered only on the crop pixels the code can reach (the background elsewhere). Pixels of
     other markers' codes inside the crop get zero weight; so do the ID-bit modules of a marker
     whose ID is unknown (``id = −1``). All markers with the
@@ -362,17 +362,13 @@ def refine(
 
 
 def _group_window(img_shape, markers, code: HPCode, idx, sigma_cap):
-    """Crop size (px) of a group (the largest rotated code + a PSF margin, a multiple of 4),
-    the module reach and the number of modelled pixels."""
+    """Crop size (px) of a group (the largest code's diagonal + a PSF margin, a multiple of
+    16: any angle, and pixel sizes within a few %, share one compilation), the module reach and
+    the number of modelled pixels."""
     rows, cols = img_shape
     margin = math.ceil(3 * sigma_cap + 1.5)  # px around the code's bounding box
-    width = 0.0
-    for i in idx:
-        mk = markers[i]
-        th = float(np.asarray(mk.pose.theta))
-        side = code.size / float(mk.pixel_size)
-        width = max(width, side * (abs(math.cos(th)) + abs(math.sin(th))))
-    size = 4 * math.ceil((width + 2 * margin) / 4)
+    width = max(code.size / float(markers[i].pixel_size) for i in idx) * math.sqrt(2)
+    size = 16 * math.ceil((width + 2 * margin) / 16)
     crop = (min(size, rows), min(size, cols))
     s_max = 1.05 * max(float(markers[i].pixel_size) for i in idx)
     s_min = min(float(markers[i].pixel_size) for i in idx) / 1.05
