@@ -12,8 +12,9 @@ same run, and prints the ratios detect / FFT, with a breakdown of the steady-sta
 the coarse finder search, snapshot extraction, the fine estimator (``hpjax.estimate_phase``) and ID
 decoding (each timed alone, best of ``--repeats``), and the whole call with the estimator
 replaced by its cached result ("detect outside estimate": the part that does not depend on
-``hpjax.estimate_phase``). It then times, as ratios to the same FFT, the same frame with
-Gaussian read noise of σ = 650 DN added (instead of the camera noise), and a 384×384 px 12-bit
+``hpjax.estimate_phase``). It then times, as ratios to the same FFT, the same frame noise-free
+(12-bit rounding only), with Gaussian read noise of σ = 650 DN added (instead of the camera
+noise), and a 384×384 px 12-bit
 frame of one ``HPCode(33, 8.0)`` (background 1000 DN, contrast 2000 DN, σ_PSF = 1 px, read noise
 650 DN: a noisy small frame, the labelling search's worst case). No thresholds.
 """
@@ -78,7 +79,8 @@ def noise_cases(t_fft: float, repeats: int) -> None:
     rng = np.random.default_rng(1)
     read = np.clip(np.rint(clean + rng.normal(0.0, 650.0, SHAPE)), 0, FULL_SCALE)
     small, truth = build_small_noisy()
-    cases = {"frame, read noise 650 DN": (read, PERIOD, dict(zip(IDS, TRUTH, strict=True))),
+    cases = {"frame, noise-free": (np.rint(clean), PERIOD, dict(zip(IDS, TRUTH, strict=True))),
+             "frame, read noise 650 DN": (read, PERIOD, dict(zip(IDS, TRUTH, strict=True))),
              "384² frame, read noise 650": (small, 8.0, {truth[3]: truth[:3]})}
     print(f"{'noisy frame':30} {'ms':>8} {'/fft':>8}  markers")
     for name, (image, period, want) in cases.items():

@@ -124,13 +124,24 @@ def test_bad_images_give_no_markers(image):
     assert detect(image, period=8.0) == []
 
 
-def test_code_cut_by_border_is_reported_not_dropped():
+def test_code_near_the_border_is_measured_and_a_cut_one_reported():
+    """Half a module of margin: measured "ok" on a snapshot padded past the frame (all four
+    sides by quarter turns); cut by a module and a half: status "border", pose still measured."""
     code = HPCode(33, 6.0, marker_id=3)
-    # the code's left edge (x = 51 − 49.5 px) is within a module of the image border
+    # the code's left edge (x = 51 − 49.5 px) is half a module (1.5 px) inside the frame
     img = _scene(code, Pose(51.0, 160.0, 0.0), shape=(320, 320))
-    markers = detect(img, period=6.0)
-    assert len(markers) == 1 and markers[0].status == "border"
-    assert abs(float(markers[0].pose.x) - 51.0) < 1.0  # coarse pose
+    for k in range(4):
+        (m,) = detect(np.rot90(img, k), period=6.0)
+        x, y = 51.0, 160.0
+        for _ in range(k):
+            x, y = y, 319 - x
+        assert m.status == "ok" and m.id == 3, (k, m.status)
+        assert abs(float(m.pose.x) - x) < 2e-3 and abs(float(m.pose.y) - y) < 2e-3
+        assert m.quality["border_margin"] == pytest.approx(0.5, abs=0.02)
+    img = _scene(code, Pose(45.0, 160.0, 0.0), shape=(320, 320))  # 4.5 px outside
+    (m,) = detect(img, period=6.0)
+    assert m.status == "border" and m.quality["cut_fraction"] > 0.02
+    assert abs(float(m.pose.x) - 45.0) < 0.05 and abs(float(m.pose.y) - 160.0) < 0.05
 
 
 def test_nan_pixels_and_rgb_input():

@@ -72,7 +72,8 @@ def module_levels(image, n_modules, x, y, theta, module_px, samples: int = 5,
 
 
 def read_grid(levels: np.ndarray, n_modules: int, polarity: str):
-    """Dot-coloured modules (N×N bool) from :func:`module_levels`, and each module's margin.
+    """Dot-coloured modules (N×N bool) from :func:`module_levels`, and each module's margin
+    (None, None when fewer than half the known modules are inside the image).
 
     The threshold is midway between the medians of the expected dot and background modules of
     an ID-0 layout (the ID row excluded); the margin is |level − threshold| / half-contrast.
@@ -83,10 +84,10 @@ def read_grid(levels: np.ndarray, n_modules: int, polarity: str):
     known = np.ones_like(expected)
     known[0, id_bit_columns(n_modules)] = False
     finite = np.isfinite(levels)
-    if not finite[known].all():
+    if finite[known].mean() < 0.5:  # (a code cut by the frame: its modules inside are read)
         return None, None
-    dot = np.median(levels[expected & known])
-    bg = np.median(levels[~expected & known])
+    dot = np.median(levels[expected & known & finite])
+    bg = np.median(levels[~expected & known & finite])
     half = 0.5 * (dot - bg)
     if not half > 0:
         return None, None
@@ -111,7 +112,8 @@ class IdReading:
         between a present dot (the dots' level there) and a removed one (the gaps' level),
         with the Gaussian noise of the code's own module levels.
     confidence : smallest margin of an ID bit from its threshold, in half-contrasts (0…1).
-    layout_match : fraction of modules, ID bits excluded, that agree with the layout.
+    layout_match : fraction of modules, ID bits excluded, that agree with the layout (of those
+        inside the image).
     noise : rms std of one whole-module level (DN) of the code's gaps and dots.
     """
 
@@ -150,45 +152,90 @@ def _module_noise(levels: np.ndarray, n_modules: int) -> tuple[float, float]:
     return spread(rows[odd], cols[odd], 1), spread(rows[even], cols[even], 2)
 
 
-def _plane_at(levels, rows, cols, at_cols):
-    """A plane a + b·row + c·col fitted to ``levels[rows, cols]`` (twice: the second time
-    without the residuals beyond 3 robust σ), evaluated at row 0 of ``at_cols``; and the
-    number of levels used and the robust std of the levels about the plane. NaN where too few
-    levels are finite."""
+def _edge_neighbours(grid: np.ndarray) -> np.ndarray:
+    """Dot-coloured edge neighbours of every module (N×N counts; outside the code: none)."""
+    g = np.pad(grid.astype(float), 1)
+    n = grid.shape[0]
+
+    def at(dr, dc):
+        return g[1 + dr : 1 + dr + n, 1 + dc : 1 + dc + n]
+
+    return at(-1, 0) + at(1, 0) + at(0, -1) + at(0, 1)
+
+
+REFERENCE_ROWS = 9
+"""Module rows (from the ID row) whose known modules are the ID bits' references."""
+
+
+def _reference_model(levels: np.ndarray, n_modules: int, bit_cols: np.ndarray):
+    """The two models of every ID bit, fitted to the known modules near the ID row.
+
+    The known modules of rows 0…8 (finders, their quiet borders, the ID bits and the modules
+    touching an ID bit left out) are fitted, robustly, by a background plane, plus a contrast
+    plane for dot modules, plus the spill of the dot-coloured edge neighbours (blur): level =
+    b(r, c) + dot·k(r, c) + a·n_edge. A bit's edge neighbours are gaps, so its models are b and
+    b + k at row 0 of its column: a removed dot reads as the background (with the small spill
+    of diagonal dots, which the lattice's gaps all share: a diagonal term is not identifiable
+    from them), not as the gaps beside dots.
+
+    Returns ``(gap, dot, var_gap, var_dot, s_gap, s_dot, n_obs)``: the models' values at the
+    bits (DN), the variance (DN²) of those values from the fit per unit of level variance
+    (times the module variance: the models' own noise), the robust stds (DN) of the gap and
+    dot residuals, and the number of levels used. NaN values (and 0 used) where too few are
+    finite.
+    """
+    n = n_modules
+    layout = HPCode(n).modules
+    edge = _edge_neighbours(layout)
+    use = np.zeros((n, n), bool)
+    use[:REFERENCE_ROWS] = True
+    for r0, c0 in ((0, 0), (0, n - 8), (n - 8, 0)):
+        use[r0 : r0 + 8, c0 : c0 + 8] = False  # finders and their quiet borders
+    for c in bit_cols:
+        use[:2, max(c - 1, 0) : c + 2] = False  # the bits and the modules touching them
+    use &= np.isfinite(levels)
+    rows, cols = np.nonzero(use)
+    dots = layout[rows, cols].astype(float)
+
+    def design(r, c, dot, ne):
+        one = np.ones(len(r))
+        return np.stack([one, r, c, dot, dot * r, dot * c, ne], axis=1).astype(float)
+
+    x = design(rows, cols, dots, edge[rows, cols])
     v = levels[rows, cols]
-    ok = np.isfinite(v)
-    design = np.stack([np.ones(len(v)), rows, cols], axis=1).astype(float)
-    for _ in range(2):
-        if ok.sum() < 6:
-            return np.full(len(at_cols), np.nan), 0, np.nan
-        coef = np.linalg.lstsq(design[ok], v[ok], rcond=None)[0]
-        res = np.where(ok, v - design @ coef, np.nan)
-        mad = 1.4826 * np.nanmedian(np.abs(res - np.nanmedian(res)))
-        ok = ok & (np.abs(np.nan_to_num(res, nan=np.inf)) <= 3 * mad + 1e-12)
-    return coef[0] + coef[2] * np.asarray(at_cols, float), int(ok.sum()), float(mad)
+    nan = np.full(len(bit_cols), np.nan)
+    ok = np.ones(len(v), bool)
+    for _ in range(2):  # the second fit without the residuals beyond 3 robust σ
+        if ok.sum() < 2 * x.shape[1] or min(dots[ok].sum(), (1 - dots[ok]).sum()) < 4:
+            return nan, nan, nan, nan, np.nan, np.nan, 0
+        coef, *_ = np.linalg.lstsq(x[ok], v[ok], rcond=None)
+        res = v - x @ coef
+        mad = 1.4826 * np.median(np.abs(res[ok] - np.median(res[ok])))
+        ok &= np.abs(res) <= 3 * mad + 1e-12
+    zero = np.zeros(len(bit_cols))
+    at_gap = design(zero, bit_cols, zero, zero)
+    at_dot = design(zero, bit_cols, zero + 1, zero)
+    cov = np.linalg.pinv(x[ok].T @ x[ok])
+    var_gap = np.einsum("ij,jk,ik->i", at_gap, cov, at_gap)
+    var_dot = np.einsum("ij,jk,ik->i", at_dot, cov, at_dot)
 
+    def spread(mask):
+        r = res[ok & mask]
+        return float(1.4826 * np.median(np.abs(r - np.median(r)))) if len(r) >= 8 else np.nan
 
-def _wide_references(n: int) -> tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]:
-    """(rows, cols) of reference dots and gaps for a small code: the ID side's (rows 0–6
-    between the top finders) and the first rows below the finders across the whole width
-    (dots of row 8, gaps of rows 7 and 9)."""
-    between = np.arange(8, n - 8)
-    dots = [(r, c) for r in (2, 4, 6) for c in between if c % 2 == 0]
-    dots += [(8, c) for c in range(0, n, 2)]
-    gaps = [(0, c) for c in between if c % 2] + [(1, c) for c in between]
-    gaps += [(7, c) for c in range(n)] + [(9, c) for c in range(1, n, 2)]
-    (rd, cd), (rg, cg) = np.array(dots).T, np.array(gaps).T
-    return (rd, cd), (rg, cg)
+    return (at_gap @ coef, at_dot @ coef, var_gap, var_dot, spread(dots == 0),
+            spread(dots == 1), int(ok.sum()))
 
 
 def read_id(image, n_modules, x, y, theta, module_px, polarity) -> IdReading:
     """ID, its error probability, confidence and layout match of a code at a measured pose
     (module levels averaged over whole modules).
 
-    Each ID bit (row 0) is compared with two references at its place: planes fitted to the
-    ID side's dots (rows 2 and 4) and gaps (rows 0–1), so illumination gradients do not flip
-    bits; the bit is the likelier of the two Gaussian models (noise from the code's own gaps
-    and dots, the planes' own variance included).
+    Each ID bit (row 0) is compared with its two models, a present dot and the background, at
+    its place (:func:`_reference_model`: planes with the blur's spill of neighbouring dots,
+    fitted to the known modules near the ID row, so illumination gradients do not flip bits);
+    the bit is the likelier of the two Gaussian models (noise from the code's own gaps and
+    dots, the fit's own variance included).
     """
     # whole modules: a dot's neighbours are gaps, so the whole module holds its signal (≈ 1.4×
     # the SNR of the central 70 %)
@@ -199,32 +246,22 @@ def read_id(image, n_modules, x, y, theta, module_px, polarity) -> IdReading:
     if polarity == "dark":
         levels = -levels
     cols = np.asarray(id_bit_columns(n_modules), dtype=int).reshape(-1)
-    # references at each bit: planes through the ID side's dots (rows 2–4) and gaps (rows
-    # 0–1), fitted robustly (illumination gradients; a few references' noise, not 3 or 5)
-    span = np.arange(8, n_modules - 8)
-    r_dot, c_dot = np.meshgrid([2, 4], span[span % 2 == 0], indexing="ij")
-    gap_cells = [(0, c) for c in span if c % 2] + [(1, c) for c in span]
-    r_gap, c_gap = np.array(gap_cells).T
-    dot, n_dot, e_dot = _plane_at(levels, r_dot.ravel(), c_dot.ravel(), cols)
-    gap, n_gap, e_gap = _plane_at(levels, r_gap, c_gap, cols)
-    if n_dot == 0 or n_gap == 0:  # a small code (N < 25): too few references beside its bits
-        (r_dot, c_dot), (r_gap, c_gap) = _wide_references(n_modules)
-        dot, n_dot, e_dot = _plane_at(levels, r_dot, c_dot, cols)
-        gap, n_gap, e_gap = _plane_at(levels, r_gap, c_gap, cols)
+    gap, dot, fit_gap, fit_dot, e_gap, e_dot, n_obs = _reference_model(levels, n_modules, cols)
     half = 0.5 * (dot - gap)
     mid = 0.5 * (dot + gap)
     value = levels[0][cols]
-    # a floor of 5 % of the contrast: the models' own error (blur, spill of neighbouring dots)
-    known = half[np.isfinite(half)]  # none where the reference planes fail (clipped codes)
+    # a floor of 5 % of the contrast: the models' own error (blur, spill of farther dots)
+    known = half[np.isfinite(half)]  # none where the reference fit fails (clipped codes)
     contrast = float(np.median(2 * known)) if known.size else 0.0
     floor = max(0.05 * contrast, 1e-12) if contrast > 0 else np.inf
     # the module noise from the code's own lattice, else (small codes) from the references'
-    # scatter about their planes
+    # scatter about their fit
     s_gap, s_dot = (max(v if np.isfinite(v) else e, floor) if np.isfinite(v) or np.isfinite(e)
                     else np.inf for v, e in zip(_module_noise(levels, n_modules), (e_gap, e_dot),
                                                 strict=True))
-    var_dot = s_dot**2 * (1 + 3.0 / max(n_dot, 1))  # a plane's value: ≈ 3/n of one level's
-    var_gap = s_gap**2 * (1 + 3.0 / max(n_gap, 1))
+    # a model's value carries the fit's own variance (the fit's levels are as noisy as one)
+    var_dot = s_dot**2 * (1 + fit_dot) if n_obs else np.full(len(cols), np.inf)
+    var_gap = s_gap**2 * (1 + fit_gap) if n_obs else np.full(len(cols), np.inf)
     sigma = float(np.sqrt(0.5 * (s_gap**2 + s_dot**2)))
     with np.errstate(invalid="ignore", divide="ignore"):
         # log-likelihood ratio removed : present (a bit of 1 : 0)
@@ -243,7 +280,7 @@ def read_id(image, n_modules, x, y, theta, module_px, polarity) -> IdReading:
     marker_id = int(sum(int(b) << i for i, b in enumerate(bits)))
     confidence = float(np.clip(np.min(margins), 0, 1)) if len(cols) else 1.0
     expected = HPCode(n_modules, 1.0, marker_id).modules
-    known = np.ones_like(expected)
+    known = np.isfinite(levels)
     known[0, cols] = False
     match = float(np.mean(grid[known] == expected[known]))
     return IdReading(marker_id, error, confidence, match, float(sigma))

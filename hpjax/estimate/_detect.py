@@ -25,6 +25,7 @@ from ._finders import (
     noise_to_range,
 )
 from ._marker import Marker
+from ._pairs import pair_codes
 from ._phase import OK, STATUS_NAMES, EstimatorConfig, estimate_phase
 from ._saturation import flag_saturated
 
@@ -76,7 +77,8 @@ def snapshot_size_for(code: CoarseCode) -> int:
 
 
 def extract_snapshot(image: np.ndarray, cx: float, cy: float, size: int, out=None):
-    """S×S crop centred on (cx, cy), padded with the crop's mean where it leaves the image.
+    """S×S crop centred on (cx, cy), padded with the crop's median (the background around a
+    code: its dots cover a minority of the crop) where it leaves the image.
 
     Returns the snapshot (written into ``out``, an S×S array, when given) and its top-left
     offset (col, row) in image pixels.
@@ -88,23 +90,44 @@ def extract_snapshot(image: np.ndarray, cx: float, cy: float, size: int, out=Non
     c0, c1 = max(ox, 0), min(ox + size, cols)
     part = image[r0:r1, c0:c1]
     snap = np.empty((size, size)) if out is None else out
-    if part.shape != (size, size):  # leaves the image: pad with the crop's mean
-        snap[...] = float(np.mean(part)) if part.size else 0.0
+    if part.shape != (size, size):  # leaves the image: pad with the crop's median
+        fill = float(np.median(part)) if part.size else 0.0
+        snap[...] = fill if math.isfinite(fill) else float(np.mean(part))
     if part.size:
         snap[r0 - oy : r1 - oy, c0 - ox : c1 - ox] = part
     return snap, (ox, oy)
 
 
-def _inside(image_shape, code: CoarseCode, margin_modules: float = 1.0) -> bool:
+MEASURE_MARGIN = -2.0
+"""Smallest coarse margin (modules; negative: cut) of a code that is measured; codes cut
+further keep their coarse pose (status "border")."""
+
+
+def border_margin(image_shape, x, y, theta, n_modules, module) -> float:
+    """Distance (modules) of the code's outer corners (rotated square of N modules) inside the
+    frame's edge pixels: negative where the code is cut by the border."""
     rows, cols = image_shape
-    h = (code.n_modules / 2 + margin_modules) * code.module
-    ct, st = math.cos(code.theta), math.sin(code.theta)
-    for su, sv in ((-1, -1), (1, -1), (1, 1), (-1, 1)):
-        x = code.x + (ct * su - st * sv) * h
-        y = code.y + (st * su + ct * sv) * h
-        if not (0 <= x <= cols - 1 and 0 <= y <= rows - 1):
-            return False
-    return True
+    h = n_modules / 2 * module
+    ct, st = math.cos(theta), math.sin(theta)
+    xs = [x + (ct * su - st * sv) * h for su, sv in ((-1, -1), (1, -1), (1, 1), (-1, 1))]
+    ys = [y + (st * su + ct * sv) * h for su, sv in ((-1, -1), (1, -1), (1, 1), (-1, 1))]
+    return min(min(xs), min(ys), cols - 1 - max(xs), rows - 1 - max(ys)) / module
+
+
+def cut_fraction(image_shape, x, y, theta, n_modules, module) -> float:
+    """Fraction of the code's modules whose centres lie outside the frame."""
+    idx = (np.arange(n_modules) - (n_modules - 1) / 2) * module
+    u, v = np.meshgrid(idx, idx)
+    ct, st = math.cos(theta), math.sin(theta)
+    px, py = x + ct * u - st * v, y + st * u + ct * v
+    rows, cols = image_shape
+    inside = (px >= -0.5) & (px <= cols - 0.5) & (py >= -0.5) & (py <= rows - 0.5)
+    return float(1.0 - inside.mean())
+
+
+def _inside(image_shape, code: CoarseCode, margin_modules: float = 1.0) -> bool:
+    return border_margin(image_shape, code.x, code.y, code.theta, code.n_modules,
+                         code.module) >= margin_modules
 
 
 def repair_pixels(img: np.ndarray, bad: np.ndarray | None = None) -> np.ndarray:
@@ -185,8 +208,13 @@ def detect(
     Markers sorted by ID then position. Status "ok": pose measured and ID read with a
     probability of being wrong (``quality["id_error_probability"]``, from the module levels'
     likelihood) of at most ``ID_ERROR_THRESHOLD`` (1e-2); "id-uncertain" above it (pose
-    measured, ID likeliest). A code too close to the border to measure is reported with
-    status "border" and its coarse pose; a failed fine estimate keeps its status name.
+    measured, ID likeliest). A code near the frame's edge is measured on a snapshot padded
+    with the crop's median; one cut by the edge (``quality["border_margin"]`` < 0 modules,
+    ``quality["cut_fraction"]`` of its modules outside) is reported with status "border", with
+    its measured pose (its coarse pose when cut by more than 2 modules or when the estimate
+    fails); a failed fine estimate keeps its status name. A code whose third finder is hidden
+    is found from the other two when its lattice has their period and angle and its modules
+    read as the layout (``quality["finders"]`` = 2).
     Never raises for image content; ``ValueError`` for an invalid image or period.
     """
     if np.iscomplexobj(image):
@@ -250,10 +278,12 @@ def detect(
     if not options:  # noisy images: the vectorised ring-model search first
         pyramid = Pyramid.of(img)
         if pyramid.noise_to_range >= NOISY_RANGE:
-            coarse = group_triples(scan_finders(pyramid, polarity), n_modules=n_modules)
+            finders = scan_finders(pyramid, polarity)
+            coarse = group_triples(finders, n_modules=n_modules)
             markers = _markers(img, coarse, *args) if coarse else []
+            markers += _two_finder_markers(img, finders, markers, *args)
             if markers:
-                return markers
+                return _sorted(markers)
     finders = find_finders(img, polarity=polarity, **options)
     coarse = group_triples(finders, n_modules=n_modules)
     if not coarse and "smoothing" not in options and noise_to_range(img) >= 0.02:
@@ -263,19 +293,27 @@ def detect(
             coarse = group_triples(finders, n_modules=n_modules)
             if coarse:
                 break
-    return _markers(img, coarse, *args)
+    markers = _markers(img, coarse, *args)
+    return _sorted(markers + _two_finder_markers(img, finders, markers, *args))
+
+
+def _sorted(markers: list[Marker]) -> list[Marker]:
+    return sorted(markers, key=lambda m: (m.id, float(m.pose.y), float(m.pose.x)))
 
 
 def _markers(img, coarse, period, n_modules, snapshot, config, min_layout_match,
-             check_finite=False) -> list[Marker]:
+             check_finite=False, pairs=False) -> list[Marker]:
     """Measure, decode and validate coarse codes; sorted markers.
 
     ``check_finite`` raises ``_NonFinite`` where a snapshot or a code region holds NaN/inf.
+    ``pairs``: the codes are two-finder hypotheses (:func:`pair_codes`), kept only when
+    measured, with the lattice period and angle the finders predict and a layout match of at
+    least :data:`PAIR_LAYOUT_MATCH`.
     """
     markers: list[Marker] = []
     inside = []
     for code in coarse:
-        if _inside(img.shape, code):
+        if _inside(img.shape, code, MEASURE_MARGIN):
             inside.append(code)
         else:
             if check_finite and not np.isfinite(_code_region(img, code)).all():
@@ -298,18 +336,31 @@ def _markers(img, coarse, period, n_modules, snapshot, config, min_layout_match,
                                          check_finite), strict=True):
             inside[i], results[i] = redo[i], res
     for code, res in zip(inside, results, strict=True):
+        if res["status"] != OK and pairs:
+            continue
         if res["status"] != OK:
-            markers.extend(
-                _coarse_marker(img, code, period, STATUS_NAMES[res["status"]], min_layout_match)
-            )
+            name = STATUS_NAMES[res["status"]] if _inside(img.shape, code, 0.0) else "border"
+            markers.extend(_coarse_marker(img, code, period, name, min_layout_match))
             continue
         n = code.n_modules
         lam = res["pixel_period"]
         reading = read_id(img, n, res["x"], res["y"], res["theta"], lam / 2, code.polarity)
-        if reading.layout_match < min_layout_match:
+        cut = cut_fraction(img.shape, res["x"], res["y"], res["theta"], n, lam / 2)
+        if reading.layout_match < min_layout_match:  # (of the modules inside the frame)
+            continue
+        if pairs and not _confirms(code, res, reading):
             continue
         quality = {k: res[k] for k in _QUALITY}
         quality.update(_id_quality(reading), snapshot=res["snapshot"])
+        margin = border_margin(img.shape, res["x"], res["y"], res["theta"], n, lam / 2)
+        if margin < 0:
+            status = "border"  # measured, but the code is cut: its ID may be unread
+        elif reading.error_probability <= ID_ERROR_THRESHOLD:
+            status = "ok"
+        else:
+            status = "id-uncertain"
+        quality.update(border_margin=margin, cut_fraction=cut,
+                       finders=3 - sum(math.isinf(f.score) for f in code.finders))
         markers.append(
             Marker(
                 id=reading.marker_id,
@@ -318,14 +369,46 @@ def _markers(img, coarse, period, n_modules, snapshot, config, min_layout_match,
                 n_modules=n,
                 polarity=code.polarity,
                 period=float(period),
-                status="ok" if reading.error_probability <= ID_ERROR_THRESHOLD
-                else "id-uncertain",
+                status=status,
                 quality=quality,
             )
         )
-    markers = flag_saturated(img, markers)
-    markers.sort(key=lambda m: (m.id, float(m.pose.y), float(m.pose.x)))
-    return markers
+    return _sorted(flag_saturated(img, markers))
+
+
+PAIR_LAYOUT_MATCH = 0.9
+"""Smallest layout match of a code confirmed by two finders and its lattice."""
+PAIR_PERIOD_TOL = 0.05  # relative: measured lattice period against the finders' module × 2
+PAIR_ANGLE_TOL = 0.05  # rad: measured lattice angle against the finders' direction
+
+
+def _confirms(code: CoarseCode, res: dict, reading) -> bool:
+    """A two-finder hypothesis's lattice has the finders' period and angle and its modules
+    read as the layout (the missing finder's corner included)."""
+    period_err = abs(res["pixel_period"] / code.pixel_period - 1)
+    angle_err = abs(math.remainder(res["theta"] - code.theta, 2 * math.pi))
+    return (reading.layout_match >= PAIR_LAYOUT_MATCH and period_err <= PAIR_PERIOD_TOL
+            and angle_err <= PAIR_ANGLE_TOL)
+
+
+def _two_finder_markers(img, finders, found: list[Marker], *args) -> list[Marker]:
+    """Markers of codes with two of ``finders`` visible, away from the ``found`` codes."""
+    def free(f):
+        return all(math.hypot(f.x - float(m.pose.x), f.y - float(m.pose.y))
+                   > m.n_modules / 2 * m.period / m.pixel_size / 2 for m in found)
+
+    hyps = [h for h in pair_codes([f for f in finders if free(f)], n_modules=args[1])
+            if _inside(img.shape, h, MEASURE_MARGIN)]
+    if not hyps:
+        return []
+    out: list[Marker] = []
+    for m in sorted(_markers(img, hyps, *args, pairs=True),
+                    key=lambda m: -m.quality["layout_match"]):
+        module = m.period / m.pixel_size / 2
+        if all(math.hypot(float(m.pose.x - k.pose.x), float(m.pose.y - k.pose.y)) > module
+               for k in out + found):
+            out.append(m)
+    return out
 
 
 def _code_region(img, code: CoarseCode) -> np.ndarray:
