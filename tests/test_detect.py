@@ -126,7 +126,8 @@ def test_bad_images_give_no_markers(image):
 
 def test_code_near_the_border_is_measured_and_a_cut_one_reported():
     """Half a module of margin: measured "ok" on a snapshot padded past the frame (all four
-    sides by quarter turns); cut by a module and a half: status "border", pose still measured."""
+    sides by quarter turns); its free corner cut by a module: status "border", pose still
+    measured."""
     code = HPCode(33, 6.0, marker_id=3)
     # the code's left edge (x = 51 − 49.5 px) is half a module (1.5 px) inside the frame
     img = _scene(code, Pose(51.0, 160.0, 0.0), shape=(320, 320))
@@ -138,10 +139,12 @@ def test_code_near_the_border_is_measured_and_a_cut_one_reported():
         assert m.status == "ok" and m.id == 3, (k, m.status)
         assert abs(float(m.pose.x) - x) < 2e-3 and abs(float(m.pose.y) - y) < 2e-3
         assert m.quality["border_margin"] == pytest.approx(0.5, abs=0.02)
-    img = _scene(code, Pose(45.0, 160.0, 0.0), shape=(320, 320))  # 4.5 px outside
+    # the free corner 1 module (3 px) past the right edge (θ = −45°)
+    img = _scene(code, Pose(252.0, 160.0, -np.pi / 4), shape=(320, 320))
     (m,) = detect(img, period=6.0)
-    assert m.status == "border" and m.quality["cut_fraction"] > 0.02
-    assert abs(float(m.pose.x) - 45.0) < 0.05 and abs(float(m.pose.y) - 160.0) < 0.05
+    assert m.status == "border" and m.quality["border_margin"] == pytest.approx(-1.0, abs=0.02)
+    assert 0 < m.quality["cut_fraction"] < 0.01
+    assert abs(float(m.pose.x) - 252.0) < 1e-3 and abs(float(m.pose.y) - 160.0) < 1e-3
 
 
 def test_nan_pixels_and_rgb_input():
