@@ -211,7 +211,9 @@ def _reference_model(levels: np.ndarray, n_modules: int, bit_cols: np.ndarray):
         coef, *_ = np.linalg.lstsq(x[ok], v[ok], rcond=None)
         res = v - x @ coef
         mad = 1.4826 * np.median(np.abs(res[ok] - np.median(res[ok])))
-        ok &= np.abs(res) <= 3 * mad + 1e-12
+        # at least 5 % of the contrast: a noise-free image's residuals are the model's own
+        # small, structured error, which must not reject most levels
+        ok &= np.abs(res) <= max(3 * mad, 0.05 * abs(coef[3])) + 1e-12
     zero = np.zeros(len(bit_cols))
     at_gap = design(zero, bit_cols, zero, zero)
     at_dot = design(zero, bit_cols, zero + 1, zero)
