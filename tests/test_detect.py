@@ -8,8 +8,8 @@ from skimage.io import imread
 from hpjax import Camera, HPCode, Pose, detect, relative_pose, render_image
 from hpjax.estimate import _detect
 from hpjax.estimate._decode import sample_bilinear
-from hpjax.estimate._detect import as_gray_image
 from hpjax.estimate._finders import _fill_holes, _hull_pixels
+from hpjax.estimate._gray import as_gray_image
 from hpjax.layout import finder_pattern
 
 
@@ -92,6 +92,22 @@ def test_noisy_twelve_bit_image_is_detected():
     assert m.status == "ok" and m.id == 77
     assert abs(float(m.pose.x) - float(truth.x)) < 0.1  # CRLB ≈ 0.016 px here
     assert abs(float(m.pose.y) - float(truth.y)) < 0.1
+    # the last step: refined with the image's own noise model (σ ≈ 650 DN found)
+    (r,) = detect(img.astype(np.uint16), period=8.0, refine="auto")
+    assert r.quality["refine_status"] == "converged" and r.id == 77
+    assert 0.5 < r.quality["refine_std_x"] / 0.016 < 2  # its standard error: the bound's size
+    assert abs(float(r.pose.x) - float(truth.x)) < 0.08
+    assert abs(float(r.pose.y) - float(truth.y)) < 0.08
+    with pytest.raises(ValueError, match="refine must be"):
+        detect(img, period=8.0, refine="yes")
+
+
+def test_refine_auto_keeps_the_phase_estimate_of_a_noise_free_image(ideal_case):
+    code, truths, found = ideal_case
+    image = _scene(code, truths[0])
+    (m,) = detect(image, period=8.0, snapshot=256, refine="auto")
+    assert "refine_status" not in m.quality  # noise-free: nothing to gain
+    assert m.pose == found[0][0].pose
 
 
 def _qr_like(size=25, ppm=6, seed=0):

@@ -14,8 +14,8 @@ import numpy as np
 
 from .._pose import Pose
 from ..layout import HPCode
-from ._detect import as_gray_image
 from ._finders import find_finders, group_triples
+from ._gray import as_gray_image
 
 
 def finder_centre(image, *, n_modules: int | None = None, polarity: str | None = None) -> list:

@@ -13,6 +13,7 @@ from scipy import ndimage
 from .._pose import Pose
 from ..layout import FINDER_SIZE
 from ..layout import _check_n_modules as check_n_modules
+from ..render._camera import Camera
 from ..render._validate import check_int, check_number
 from ._decode import ID_ERROR_THRESHOLD, read_id
 from ._finder_scan import Pyramid, noise_sigma, scan_finders
@@ -24,6 +25,8 @@ from ._finders import (
     nearest_code_size,
     noise_to_range,
 )
+from ._gray import as_gray_image
+from ._last_step import check_refine_option, refine_measured
 from ._marker import Marker
 from ._pairs import pair_codes
 from ._phase import OK, STATUS_NAMES, EstimatorConfig, estimate_phase
@@ -43,22 +46,6 @@ vectorised ring-model search (:func:`scan_finders`) runs before the labelling se
 
 class _NonFinite(Exception):
     """A snapshot or code region of the fast path holds NaN/inf: redo on the cleaned image."""
-
-
-def as_gray_image(image) -> np.ndarray:
-    """A 2-D float64 array from a gray or RGB(A) image; ``ValueError`` for anything else."""
-    arr = np.asarray(image)
-    if arr.dtype == object or not (np.issubdtype(arr.dtype, np.number) or arr.dtype == bool):
-        raise ValueError(f"image must be a numeric array, got dtype {arr.dtype}")
-    if arr.ndim == 3 and arr.shape[-1] in (3, 4):
-        arr = arr[..., :3].astype(np.float64) @ np.array([0.2126, 0.7152, 0.0722])
-    elif arr.ndim == 3 and arr.shape[-1] == 1:
-        arr = arr[..., 0]
-    if arr.ndim != 2:
-        raise ValueError(
-            f"image must be 2-D (rows, cols) or RGB (rows, cols, 3), got shape {arr.shape}"
-        )
-    return np.asarray(arr, dtype=np.float64)  # no copy for float64 input
 
 
 def standard_snapshot_size(side: float) -> int:
@@ -179,6 +166,8 @@ def detect(
     min_layout_match: float = 0.85,
     finder_options: dict | None = None,
     downsample: int | None = None,
+    refine: bool | str | Camera = False,
+    psf_sigma: float = 1.0,
 ) -> list[Marker]:
     """Find and measure every HP code in an image.
 
@@ -202,6 +191,14 @@ def detect(
         samples, no finder of that size is left unpaired and a code is then measured "ok" (the
         codes of one image share its pixel period, so the others are as well sampled);
         otherwise the full-resolution search runs.
+    refine : the last step, maximum-likelihood refinement of the ok markers by
+        :func:`hpjax.refine` (pose at the Cramér–Rao bound; 0.5–0.7 s a marker of 33
+        modules at 4 px on a CPU): False (default) — none, the phase estimate; True — with a
+        camera whose noise is estimated from the image (:func:`hpjax.estimate_noise`); "auto" —
+        the same, where that noise std exceeds 1e-3 of the codes' contrast (a noise-free image
+        keeps its phase estimate, within 1e-6 px); a :class:`hpjax.Camera` — with that noise
+        model. Refined markers carry the ``refine_*`` quality entries.
+    psf_sigma : starting PSF σ (px) of the refinement.
 
     Returns
     -------
@@ -217,6 +214,18 @@ def detect(
     read as the layout (``quality["finders"]`` = 2).
     Never raises for image content; ``ValueError`` for an invalid image or period.
     """
+    refine = check_refine_option(refine)
+    psf_sigma = check_number(psf_sigma, "psf_sigma", positive=True)
+    markers = _detect_markers(image, period=period, n_modules=n_modules, polarity=polarity,
+                              snapshot=snapshot, config=config,
+                              min_layout_match=min_layout_match,
+                              finder_options=finder_options, downsample=downsample)
+    return refine_measured(image, markers, refine, psf_sigma=psf_sigma) if refine else markers
+
+
+def _detect_markers(image, *, period, n_modules, polarity, snapshot, config, min_layout_match,
+                    finder_options, downsample) -> list[Marker]:
+    """:func:`detect` without its last step."""
     if np.iscomplexobj(image):
         raise TypeError("detect expects a real image, got complex values")
     period = check_number(period, "period (physical units)", positive=True)

@@ -24,7 +24,7 @@ from ..layout import HPCode
 from ..render._camera import Camera
 from ..render._render import render_image
 from ..render._validate import check_number
-from ._detect import as_gray_image
+from ._gray import as_gray_image
 from ._marker import Marker
 from ._saturation import footprint, full_scale_level
 
