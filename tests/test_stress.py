@@ -22,8 +22,11 @@ def _check(kind, seed, quarter_turns):
         assert abs(float(m.pose.y) - float(t.pose.y)) < 0.1
 
 
-@pytest.mark.parametrize("kind, quarter_turns", [("occluded-finder", 1), ("border", 3),
-                                                 ("qr-decoy", 0)])
+# the border and plain-QR cases are in tests/test_detect.py too; here by default: one frame
+@pytest.mark.parametrize("kind, quarter_turns", [
+    ("occluded-finder", 1),
+    pytest.param("border", 3, marks=pytest.mark.slow),
+    pytest.param("qr-decoy", 0, marks=pytest.mark.slow)])
 def test_stress_quick(kind, quarter_turns):
     """One frame of the hardest classes: a finder occluded (two finders and the lattice), a
     code half a module from the border, a plain QR code (no marker)."""

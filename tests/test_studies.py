@@ -279,6 +279,7 @@ def efficiency_quick(tmp_path_factory):
     return _quick(tmp_path_factory, "efficiency")
 
 
+@pytest.mark.slow  # ≈ 80 s on 2 cores: the map's quick run
 def test_efficiency_quick(efficiency_quick):
     """N = 33 at 8 px, 16 frames, 8 refined: every frame detected and refined; detect and
     refine within the sampling spread of a std from 16 and 8 frames about their measured
