@@ -17,6 +17,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from ..render._camera import Camera
+from ._gray import as_gray_image
 from ._marker import Marker
 from ._noise import NoiseEstimate, estimate_noise
 from ._refine import refine
@@ -50,10 +51,9 @@ def noise_camera(image, markers: Sequence[Marker], psf_sigma: float = 1.0,
     own noise (``noise``, else :func:`hpjax.estimate_noise`; at least 1/√12 DN for integer
     images), the first measured marker's pixel size and polarity, PSF σ ``psf_sigma`` (px, a
     starting value)."""
-    img = np.asarray(image)
-    noise = estimate_noise(img, markers, psf_sigma=psf_sigma) if noise is None else noise
+    noise = estimate_noise(image, markers, psf_sigma=psf_sigma) if noise is None else noise
     read = noise.read_noise
-    if img.dtype.kind in "iub":  # integer DN: at least the quantisation noise
+    if np.asarray(image).dtype.kind in "iub":  # integer DN: at least the quantisation noise
         read = math.hypot(read, 1 / math.sqrt(12))
     first = markers[(_measured(markers) or [0])[0]]
     return Camera(noise.shape, pixel_size=float(first.pixel_size), psf_sigma=psf_sigma,
@@ -86,8 +86,8 @@ def refine_measured(image, markers: Sequence[Marker], refine_option="auto", *,
     if isinstance(refine_option, Camera):
         camera = refine_option
     else:
-        noise = estimate_noise(np.asarray(image), markers, psf_sigma=psf_sigma)
+        noise = estimate_noise(image, markers, psf_sigma=psf_sigma)
         camera = noise_camera(image, markers, psf_sigma, noise)
         if refine_option == "auto" and not worth_refining(camera, noise):
             return list(markers)
-    return refine(image, markers, camera)
+    return refine(as_gray_image(image), markers, camera)  # gray: RGB(A) images too
