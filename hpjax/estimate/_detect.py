@@ -402,9 +402,8 @@ def _confirms(code: CoarseCode, res: dict, reading) -> bool:
 
 def _two_finder_markers(img, finders, found: list[Marker], *args) -> list[Marker]:
     """Markers of codes with two of ``finders`` visible, away from the ``found`` codes."""
-    def free(f):
-        return all(math.hypot(f.x - float(m.pose.x), f.y - float(m.pose.y))
-                   > m.n_modules / 2 * m.period / m.pixel_size / 2 for m in found)
+    def free(f):  # outside every found code's square (its own finders are inside)
+        return not any(_within_code(m, f.x, f.y) for m in found)
 
     hyps = [h for h in pair_codes([f for f in finders if free(f)], n_modules=args[1])
             if _inside(img.shape, h, MEASURE_MARGIN)]
@@ -418,6 +417,15 @@ def _two_finder_markers(img, finders, found: list[Marker], *args) -> list[Marker
                for k in out + found):
             out.append(m)
     return out
+
+
+def _within_code(m: Marker, x: float, y: float) -> bool:
+    """(x, y) (px) lies within the marker's code square, half a module of margin included."""
+    module = m.period / m.pixel_size / 2
+    dx, dy = x - float(m.pose.x), y - float(m.pose.y)
+    ct, st = math.cos(float(m.pose.theta)), math.sin(float(m.pose.theta))
+    u, v = ct * dx + st * dy, -st * dx + ct * dy
+    return max(abs(u), abs(v)) <= (m.n_modules / 2 + 0.5) * module
 
 
 def _code_region(img, code: CoarseCode) -> np.ndarray:
