@@ -4,6 +4,7 @@ x64 on, implicit rank promotion is an error, four CPU devices so sharding code i
 jaxtyping shape annotations checked at run time (beartype) for every hpjax module.
 """
 
+import functools
 import os
 import shutil
 import tempfile
@@ -24,7 +25,7 @@ jax.config.update("jax_num_cpu_devices", 4)
 from jaxtyping import install_import_hook  # noqa: E402
 
 with install_import_hook("hpjax", "beartype.beartype"):
-    import hpjax  # noqa: E402, F401
+    import hpjax  # noqa: E402
 
 from pathlib import Path  # noqa: E402
 
@@ -39,6 +40,16 @@ def data_dir() -> Path:
     if not DATA_DIR.is_dir():
         pytest.skip(f"real-image folder {DATA_DIR} is absent")
     return DATA_DIR
+
+
+@pytest.fixture(autouse=True)
+def _no_persistent_cache_in_process(monkeypatch):
+    """The ``hpjax`` command run in-process (``cli.main``) leaves JAX's persistent cache off
+    in the test process (JAX sets it up once per process, and later tests would write every
+    compilation to it); the command's subprocesses use this run's folder."""
+    real = hpjax.enable_compilation_cache
+    monkeypatch.setattr(hpjax, "enable_compilation_cache",
+                        functools.wraps(real)(lambda path=None: None))
 
 
 def pytest_unconfigure(config):

@@ -6,6 +6,7 @@ per image, float64, as in the hidden ``hpjax demo --size small``.
 
 import csv
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -454,38 +455,40 @@ def test_negative_numbers_and_frames(capsys, tmp_path):
     assert not np.array_equal(read_image(tmp_path / "s1.tif"), read_image(tmp_path / "s2.tif"))
 
 
-def test_compilation_cache_folder(tmp_path, monkeypatch):
+_CACHE_CHECKS = """
+import os, sys
+from pathlib import Path
+import jax
+import hpjax
+from hpjax._cache import compilation_cache_dir
+tmp = Path(sys.argv[1])
+os.environ.pop("HPJAX_CACHE_DIR", None)
+os.environ["XDG_CACHE_HOME"] = str(tmp / "xdg")
+assert compilation_cache_dir() == tmp / "xdg" / "hpjax"
+for off in ("off", "0", ""):
+    os.environ["HPJAX_CACHE_DIR"] = off
+    assert compilation_cache_dir() is None
+assert hpjax.enable_compilation_cache() is None  # disabled: nothing set
+assert jax.config.jax_compilation_cache_dir is None
+os.environ["HPJAX_CACHE_DIR"] = str(tmp / "c")
+assert hpjax.enable_compilation_cache() == tmp / "c"
+assert (tmp / "c").is_dir()
+assert jax.config.jax_compilation_cache_dir == str(tmp / "c")
+assert jax.config.jax_persistent_cache_min_compile_time_secs == 0.0
+os.environ["HPJAX_CACHE_DIR"] = str(tmp / "other")
+assert hpjax.enable_compilation_cache() == tmp / "c"  # already set: kept
+assert hpjax.enable_compilation_cache(tmp / "given") == tmp / "given"
+print("checked")
+"""
+
+
+def test_compilation_cache_folder(tmp_path):
     """HPJAX_CACHE_DIR moves or disables the cache; XDG_CACHE_HOME/hpjax by default; a folder
-    the user set for JAX is kept."""
-    import jax
-
-    import hpjax
-    from hpjax._cache import compilation_cache_dir
-
-    monkeypatch.delenv("HPJAX_CACHE_DIR", raising=False)
-    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
-    assert compilation_cache_dir() == tmp_path / "xdg" / "hpjax"
-    for off in ("off", "0", ""):
-        monkeypatch.setenv("HPJAX_CACHE_DIR", off)
-        assert compilation_cache_dir() is None
-    saved = {k: getattr(jax.config, k) for k in (
-        "jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs",
-        "jax_persistent_cache_min_entry_size_bytes")}
-    try:
-        jax.config.update("jax_compilation_cache_dir", None)
-        assert hpjax.enable_compilation_cache() is None  # disabled: nothing set
-        assert jax.config.jax_compilation_cache_dir is None
-        monkeypatch.setenv("HPJAX_CACHE_DIR", str(tmp_path / "c"))
-        assert hpjax.enable_compilation_cache() == tmp_path / "c"
-        assert (tmp_path / "c").is_dir()
-        assert jax.config.jax_compilation_cache_dir == str(tmp_path / "c")
-        assert jax.config.jax_persistent_cache_min_compile_time_secs == 0.0
-        monkeypatch.setenv("HPJAX_CACHE_DIR", str(tmp_path / "other"))
-        assert hpjax.enable_compilation_cache() == tmp_path / "c"  # already set: kept
-        assert hpjax.enable_compilation_cache(tmp_path / "given") == tmp_path / "given"
-    finally:
-        for k, v in saved.items():
-            jax.config.update(k, v)
+    the user set for JAX is kept. In a fresh process: JAX sets its cache up once per process."""
+    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    done = subprocess.run([sys.executable, "-c", _CACHE_CHECKS, str(tmp_path)], env=env,
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0 and done.stdout.strip() == "checked", done.stderr
 
 
 def test_compile_notice():
