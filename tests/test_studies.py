@@ -204,6 +204,7 @@ def sizing_quick(tmp_path_factory):
     return _quick(tmp_path_factory, "sizing")
 
 
+@pytest.mark.slow  # ≈ 85 s on 2 cores (it refines), like the other studies' quick runs
 def test_sizing_quick(sizing_quick):
     """P = 5 and 17, 24 poses: perfect < 1e-3 px at P = 5 (target 0.01), ≤ 1e-4 px / 5e-6 rad at 17;
     noisy estimator and ML refinement against the CRLB (loose bars: 24 and 12 poses)."""
