@@ -37,14 +37,16 @@ def _errors(est, truth, period):
 def ideal():
     code = HPCode(33, 4.0, marker_id=5)
     imgs, rough, truth = _batch(code, 12)
-    return code, imgs, rough, truth
+    # the first 8 (one vmapped chunk of the estimator: one compilation)
+    return (code, imgs[:8], Pose(rough.x[:8], rough.y[:8], rough.theta[:8]),
+            tuple(a[:8] for a in truth))
 
 
 def test_ideal_accuracy(ideal):
     """Ideal images at the smallest period, 4 px (S = 128): measured ≈ 4e-6 px std, 8e-6 px max
     (≈ 2e-7 px at 8 px, see test_detect); the acceptance bar is 1e-4 px std, 3e-4 px max."""
     code, imgs, rough, truth = ideal
-    est = estimate_phase(imgs, rough, np.full(12, 4.0 * 1.04), n_modules=code.n_modules)
+    est = estimate_phase(imgs, rough, np.full(8, 4.0 * 1.04), n_modules=code.n_modules)
     assert np.all(np.asarray(est.status) == 0)
     dx, dy, dth, dp = _errors(est, truth, 4.0)
     assert np.std(dx) < 2e-5 and np.std(dy) < 2e-5
@@ -129,9 +131,9 @@ def test_vmap_equals_single_and_jit(ideal):
                                np.asarray(batch.pose.x), atol=1e-9)
 
 
-def test_gradient_wrt_pixels_matches_finite_differences(ideal):
-    """Forward (jvp) and reverse (vjp) derivatives of the pose w.r.t. the pixels agree with
-    central finite differences."""
+def _pose_of_pixels(ideal):
+    """The pose (x, y, θ, period) of the first ideal snapshot as a function of its pixels, a
+    direction in pixel space and its central finite difference."""
     code, imgs, rough, truth = ideal
     img = imgs[0]
     r = Pose(rough.x[0], rough.y[0], rough.theta[0])
@@ -143,12 +145,25 @@ def test_gradient_wrt_pixels_matches_finite_differences(ideal):
     direction = jax.random.normal(jax.random.key(0), img.shape, img.dtype) * 1e-2
     eps = 1e-3
     fd = (f(img + eps * direction) - f(img - eps * direction)) / (2 * eps)
-    _, tangent = jax.jvp(f, (img,), (direction,))
-    np.testing.assert_allclose(np.asarray(tangent), np.asarray(fd), rtol=1e-4, atol=1e-9)
+    return f, img, direction, fd
+
+
+def test_gradient_wrt_pixels_matches_finite_differences(ideal):
+    """The reverse-mode (vjp) derivative of the pose w.r.t. the pixels agrees with central
+    finite differences (forward mode: the servo's gain slope, and the slow test below)."""
+    f, img, direction, fd = _pose_of_pixels(ideal)
     grad_x = jax.grad(lambda im: f(im)[0])(img)
     assert np.all(np.isfinite(np.asarray(grad_x)))
     np.testing.assert_allclose(float(jnp.vdot(grad_x, direction)), float(fd[0]), rtol=1e-4,
                                atol=1e-9)
+
+
+@pytest.mark.slow
+def test_forward_derivative_wrt_pixels_matches_finite_differences(ideal):
+    """The forward-mode (jvp) derivative of the whole pose agrees with finite differences."""
+    f, img, direction, fd = _pose_of_pixels(ideal)
+    _, tangent = jax.jvp(f, (img,), (direction,))
+    np.testing.assert_allclose(np.asarray(tangent), np.asarray(fd), rtol=1e-4, atol=1e-9)
 
 
 def test_float32(ideal):

@@ -25,6 +25,9 @@ the masks in ``_phase_masks``, the options and the sizes derived from the period
 
 from __future__ import annotations
 
+import dataclasses
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -95,14 +98,14 @@ def _initial_bands(spectrum, rough, pixel_period, sign, n_modules: int,
     return Bands(windows, carriers, sigma_f, coeff, phase_pol), ks, ku, kv
 
 
-def _status(lattice: Lattice, peak_power, sign, size: int, module_limit: float,
-            config: EstimatorConfig):
-    """The estimate's :class:`EstimateStatus` code: the first failing check."""
+def _status(lattice: Lattice, peak_power, sign, size: int, module_limit: float, limits):
+    """The estimate's :class:`EstimateStatus` code: the first failing check (``limits``: the
+    config's ``min_peak`` and ``max_residual``, traced)."""
     values = jnp.stack([lattice.cx, lattice.cy, lattice.theta, lattice.period, lattice.residual])
     period = lattice.period
     s = EstimateStatus
-    status = s.where(lattice.residual > config.max_residual, s.fit_residual, s.ok)
-    status = s.where(peak_power < config.min_peak, s.weak_signal, status)
+    status = s.where(lattice.residual > limits[1], s.fit_residual, s.ok)
+    status = s.where(peak_power < limits[0], s.weak_signal, status)
     # (a period beyond the symmetric window's: its mask would have been clipped)
     status = s.where((period < 3.0) | (period > size / 3) | (period > 2 * module_limit),
                      s.period_range, status)
@@ -111,8 +114,9 @@ def _status(lattice: Lattice, peak_power, sign, size: int, module_limit: float,
     return status_code(status)
 
 
-def _estimate_one(snapshot, rough, pixel_period, sign, n_modules: int, config: EstimatorConfig,
-                  crop: int, symmetric_passes: int, symmetric_window: int) -> PhaseEstimate:
+def _estimate_one(snapshot, rough, pixel_period, sign, limits, n_modules: int,
+                  config: EstimatorConfig, crop: int, symmetric_passes: int,
+                  symmetric_window: int) -> PhaseEstimate:
     """The estimator on one snapshot: frequency passes, then symmetric passes."""
     dtype = snapshot.dtype
     s = snapshot.shape[0]
@@ -154,20 +158,21 @@ def _estimate_one(snapshot, rough, pixel_period, sign, n_modules: int, config: E
         non_orthogonality=wrap_angle(jnp.arctan2(kv[1], kv[0]) - theta_u - jnp.pi / 2),
         peak_power=peak_power,
         residual_rms=lattice.residual,
-        status=_status(lattice, peak_power, sign, s, module_limit, config),
+        status=_status(lattice, peak_power, sign, s, module_limit, limits),
     )
 
 
-def _estimate_batch_impl(snapshots, rough, pixel_period, sign, n_modules: int,
+def _estimate_batch_impl(snapshots, rough, pixel_period, sign, limits, n_modules: int,
                          config: EstimatorConfig) -> PhaseEstimate:
     """The batched estimator (B, S, S): the spectral window, symmetric passes and their window
     from ``config`` where set, else those for unknown periods (W = S: exact at any period, and
-    slow; inside a caller's ``jit`` fix them with :func:`with_band_window`)."""
+    slow; inside a caller's ``jit`` fix them with :func:`with_band_window`); the status limits
+    from ``limits`` (min_peak, max_residual)."""
     n_modules = check_n_modules(n_modules, config.layout)
     crop, n_symmetric, window = static_sizes(snapshots.shape[-1], n_modules, config)
 
     def one(args):
-        return _estimate_one(*args, n_modules, config, crop, n_symmetric, window)
+        return _estimate_one(*args, limits, n_modules, config, crop, n_symmetric, window)
 
     # vmapped chunks of 8, in sequence: a chunk's full-size arrays stay in cache (≈ 1.4× faster
     # on a CPU than one vmap over 64 snapshots of 256²)
@@ -175,10 +180,29 @@ def _estimate_batch_impl(snapshots, rough, pixel_period, sign, n_modules: int,
                        batch_size=min(_CHUNK, snapshots.shape[0]))
 
 
-# The one jit entry, for estimate_phase and for callers inside their own jit (Tracker, servo):
-# N and the config static (hashable), the rest arrays. jax.jit's C++ dispatch costs ≈ 0.3 ms a
-# call against ≈ 1.2 ms for eqx.filter_jit's pytree partition.
-_estimate_batch = jax.jit(_estimate_batch_impl, static_argnums=(4, 5))
+# The one jit entry: N and the config (less its status limits) static (hashable), the rest
+# arrays. jax.jit's C++ dispatch costs ≈ 0.3 ms a call against ≈ 1.2 ms for eqx.filter_jit's
+# pytree partition.
+_estimate_jit = jax.jit(_estimate_batch_impl, static_argnums=(5, 6))
+_LIMITS = ("min_peak", "max_residual")
+_DEFAULT_LIMITS = {name: getattr(EstimatorConfig(), name) for name in _LIMITS}
+
+
+@functools.lru_cache(maxsize=256)
+def _split_limits(config: EstimatorConfig) -> tuple[EstimatorConfig, tuple[float, float]]:
+    """The config with default status limits (one compilation whatever the limits) and its
+    limits (min_peak, max_residual)."""
+    limits = tuple(float(getattr(config, name)) for name in _LIMITS)
+    return dataclasses.replace(config, **_DEFAULT_LIMITS), limits
+
+
+def _estimate_batch(snapshots, rough, pixel_period, sign, n_modules: int,
+                    config: EstimatorConfig) -> PhaseEstimate:
+    """The batched estimator, for :func:`estimate_phase` and for callers inside their own jit
+    (Tracker, servo): the status limits are traced, so changing them does not recompile."""
+    static, limits = _split_limits(config)
+    return _estimate_jit(snapshots, rough, pixel_period, sign,
+                         np.asarray(limits, snapshots.dtype), n_modules, static)
 
 
 def _polarity_sign(polarity):
