@@ -77,7 +77,8 @@ class EstimatorConfig(eqx.Module):
     min_peak : smallest accepted fraction of the snapshot's AC energy in the fundamental bands
         (below: status "weak-signal").
     max_residual : largest accepted weighted rms phase residual of a plane fit (rad; above:
-        status "fit-residual").
+        status "fit-residual"). The two limits are passed to the compiled estimator as values:
+        changing them does not recompile it (every other field does).
     margins : the masks' margins (:class:`MaskMargins`).
     """
 
