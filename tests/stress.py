@@ -116,16 +116,21 @@ def _finder_squares(img, rng, count, module):
     return img
 
 
-def _qr_decoy(shape, rng, module=4):
-    """A plain QR-code-like bitmap (three finders, timing rows, random data modules, no dot
-    lattice) of 33 modules, blurred, at a random angle in the frame centre."""
-    size = N
+def qr_grid(size, rng) -> np.ndarray:
+    """A plain QR code's modules (True: dark): three finders, timing rows, random data."""
     grid = rng.random((size, size)) < 0.5
     grid[:8, :8] = grid[:8, -8:] = grid[-8:, :8] = False
     for r0, c0 in ((0, 0), (0, size - 7), (size - 7, 0)):
         grid[r0 : r0 + 7, c0 : c0 + 7] = finder_pattern()
     grid[6, 8:-8] = np.arange(8, size - 8) % 2 == 0
     grid[8:-8, 6] = np.arange(8, size - 8) % 2 == 0
+    return grid
+
+
+def _qr_decoy(shape, rng, module=4):
+    """A plain QR-code-like bitmap (:func:`qr_grid`, no dot lattice) of 33 modules, blurred,
+    at a random angle in the frame centre."""
+    grid = qr_grid(N, rng)
     tile = np.kron(np.pad(grid, 4).astype(float), np.ones((module, module)))
     tile = ndimage.rotate(tile, rng.uniform(0, 360), order=1, reshape=True)
     out = np.zeros(shape)

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+import stress
 from skimage import filters
 from skimage.io import imread
 
@@ -10,7 +11,6 @@ from hpjax.estimate import _detect
 from hpjax.estimate._decode import sample_bilinear
 from hpjax.estimate._finders import _fill_holes, _hull_pixels
 from hpjax.estimate._gray import as_gray_image
-from hpjax.layout import finder_pattern
 
 
 def _angle_diff(a, b):
@@ -112,13 +112,7 @@ def test_refine_auto_keeps_the_phase_estimate_of_a_noise_free_image(ideal_case):
 
 def _qr_like(size=25, ppm=6, seed=0):
     """A plain QR-code-like bitmap: three finders, timing rows, random data modules."""
-    rng = np.random.default_rng(seed)
-    grid = rng.random((size, size)) < 0.5
-    grid[:8, :8] = grid[:8, -8:] = grid[-8:, :8] = False
-    for r0, c0 in ((0, 0), (0, size - 7), (size - 7, 0)):
-        grid[r0:r0 + 7, c0:c0 + 7] = finder_pattern()
-    grid[6, 8:-8] = np.arange(8, size - 8) % 2 == 0
-    grid[8:-8, 6] = np.arange(8, size - 8) % 2 == 0
+    grid = stress.qr_grid(size, np.random.default_rng(seed))
     img = np.kron(np.pad(grid, 4), np.ones((ppm, ppm)))
     return 255 * (1 - filters.gaussian(img, 1.0))
 
