@@ -4,19 +4,18 @@
 ``Image96.png``) holding two ``HPCode(33, 15.0)`` codes (IDs 0 and 1) at pixel size 1 µm/px
 (15 px period, σ_PSF = 1.2 px), rotated by about −87° as in that image: each code is rendered in
 float32 on a 600×600 crop and pasted into a flat background, then shot + read noise (gain
-2 e⁻/DN, 8 DN) and 12-bit rounding are applied to the whole frame with numpy (one render of the
-full frame would take minutes on a CPU). It times the first ``detect`` call (which compiles
-the fine estimator) apart from the steady-state calls (best of ``--repeats``), and one
-512×512 complex FFT (complex128: detect measures in float64 when x64 is on, as here) in the
-same run, and prints the ratios detect / FFT, with a breakdown of the steady-state call into
-the coarse finder search, snapshot extraction, the fine estimator (``hpjax.estimate_phase``) and ID
-decoding (each timed alone, best of ``--repeats``), and the whole call with the estimator
-replaced by its cached result ("detect outside estimate": the part that does not depend on
-``hpjax.estimate_phase``). It then times, as ratios to the same FFT, the same frame noise-free
-(12-bit rounding only), with Gaussian read noise of σ = 650 DN added (instead of the camera
-noise), and a 384×384 px 12-bit
-frame of one ``HPCode(33, 8.0)`` (background 1000 DN, contrast 2000 DN, σ_PSF = 1 px, read noise
-650 DN: a noisy small frame, the labelling search's worst case). No thresholds.
+2 e⁻/DN, 8 DN) and 12-bit rounding are applied to the whole frame with numpy. It times the
+first ``detect`` call (which compiles the fine estimator) apart from the steady-state calls
+(best of ``--repeats``), and one 512×512 complex FFT (complex128: detect measures in float64
+when x64 is on, as here) in the same run, and prints the ratios detect / FFT, with a breakdown
+of the steady-state call into the coarse finder search, snapshot extraction, the fine estimator
+(``hpjax.estimate_phase``) and ID decoding (each timed alone, best of ``--repeats``), and the
+whole call with the estimator replaced by its cached result ("detect outside estimate": the
+part that does not depend on ``hpjax.estimate_phase``). It then times, as ratios to the same
+FFT, the same frame noise-free (12-bit rounding only), with Gaussian read noise of σ = 650 DN
+added (instead of the camera noise), and a 384×384 px 12-bit frame of one ``HPCode(33, 8.0)``
+(background 1000 DN, contrast 2000 DN, σ_PSF = 1 px, read noise 650 DN: a noisy small frame,
+the labelling search's worst case). No thresholds.
 """
 
 from __future__ import annotations

@@ -32,6 +32,7 @@ from .layout import HPCode
 from .render._camera import Camera
 from .render._forward import (
     chunk_size,
+    code_window,
     coverage_at,
     noise_free_image,
     pixel_variance,
@@ -207,18 +208,10 @@ def _as_scene(code, pose):
 
 
 def _code_window(code: HPCode, camera: Camera, reach: float | None) -> int | None:
-    """Side (px, static) of the square window around a code's centre outside which its coverage
-    is exactly 0 (the code's circumscribed circle plus the PSF's reach and the pixel aperture),
-    or None when it would not be smaller than the image (or the reach is unknown)."""
-    if reach is None:
-        return None
-    try:
-        module_px = code.module_size / float(np.asarray(camera.pixel_size))
-    except Exception:
-        return None
-    radius = (code.n_modules / 2 * np.sqrt(2) + reach) * module_px + 1.0
-    side = int(np.ceil(2 * radius)) + 2
-    return side if side * side < camera.shape[0] * camera.shape[1] else None
+    """Side (px, static) of the code's :func:`code_window`, or None when it would not be
+    smaller than the image (or is unknown)."""
+    side = code_window(code, camera.pixel_size, reach)
+    return side if side is not None and side * side < camera.shape[0] * camera.shape[1] else None
 
 
 def _window_pixels(pose, side: int, shape, dtype):
@@ -309,6 +302,21 @@ def _weighted_fisher(mu, jac, counts, camera: Camera, noise: str, quantization: 
         weight = weight + 0.5 * (dv / var) ** 2
     fisher = jnp.einsum("...np,...n,...nq->...pq", jac, weight * counts, jac)
     return 0.5 * (fisher + jnp.swapaxes(fisher, -1, -2))
+
+
+def _bound(mu, jac, counts, weights, perm: tuple[int, ...], camera: Camera, noise: str,
+           quantization: bool):
+    """The Fisher matrix of the parameters in the order ``perm`` and the bound on their std
+    (``weights``: the pixel weights on the whole-image path, whose counts are ones)."""
+    if weights is not None:
+        counts = counts * weights
+    fisher = _weighted_fisher(mu, jac[..., perm], counts, camera, noise, quantization)
+    return fisher, jnp.sqrt(jnp.diagonal(_inverse(fisher), axis1=-2, axis2=-1))
+
+
+# one compiled program for the post-processing instead of a dozen op-by-op dispatches (and
+# their compilations, per shape)
+_bound_jit = eqx.filter_jit(_bound)
 
 
 def crlb(
@@ -423,10 +431,9 @@ def crlb(
         mu, jac, counts = jax.vmap(
             lambda ps: _jacobian_jit(codes, ps, geometry, *static))(batched)
     weights = _pixel_weights(pixel_weights, tuple(camera.shape), batch)
-    if weights is not None:  # the whole-image path: counts are ones, one per pixel
-        counts = counts * weights
-    fisher = _weighted_fisher(mu, jac[..., perm], counts, camera, noise, quantization)
-    std = jnp.sqrt(jnp.diagonal(_inverse(fisher), axis1=-2, axis2=-1))
+    # the camera's numbers as arrays: filter_jit would compile once per float value
+    fisher, std = _bound_jit(mu, jac, counts, weights, tuple(int(i) for i in perm),
+                             jax.tree.map(jnp.asarray, camera), noise, quantization)
     if batch == ():
         _check_bound(std, names, camera)
     return CRLB(std=std, fisher=fisher, names=names, noise=noise)

@@ -165,6 +165,32 @@ def test_render_window_equals_whole_grid_path():
     assert float(jnp.abs(local - whole).max()) / 100.0 <= 1e-9
 
 
+def test_code_windows_give_the_whole_image(monkeypatch):
+    """Each code rendered only on the window around it (outside, its coverage is exactly 0)
+    gives the image of the whole-frame evaluation bit for bit: one code inside, one partly
+    outside the frame, in a pose batch, and the same pose gradient."""
+    import hpjax.render._render as rendering
+
+    cam = Camera((96, 160), pixel_size=1.0, psf_sigma=1.0, background=10.0, contrast=100.0)
+    poses = [Pose(jnp.array([40.3, 47.9]), jnp.array([45.2, 51.6]), jnp.array([0.3, -2.0])),
+             Pose(jnp.array([150.2, 118.0]), jnp.array([12.7, 90.4]), jnp.array([1.1, 0.4]))]
+    codes = [CODE, CODE_B]
+    reaches = [_optics.window_reach(c, 1.0, 1.0) for c in codes]
+    side = _optics.code_window(CODE, 1.0, reaches[0])
+    assert side < 96 and rendering.image_windows(codes, 1.0, reaches, cam.shape) == (
+        (side, side),) * 2
+
+    def loss(x):
+        return jnp.sum(render_image(CODE, Pose(x, 45.2, 0.3), cam) ** 2)
+
+    windowed = render_image(codes, poses, cam)
+    grad = jax.grad(loss)(40.3)
+    monkeypatch.setattr(rendering, "image_windows", lambda c, *args: (None,) * len(c))
+    np.testing.assert_array_equal(render_image(codes, poses, cam), windowed)
+    # (a small difference of large sums over the pixels, accumulated in another order)
+    np.testing.assert_allclose(jax.grad(loss)(40.3), grad, rtol=1e-8)
+
+
 # --------------------------------------------------------------------------------------------
 # (b) no pixel locking: moments of the image follow sub-pixel translations and rotations
 

@@ -141,6 +141,21 @@ def window_reach(code: HPCode, pixel_size, psf_sigma) -> float | None:
     return None if math.floor(2 * reach) + 1 >= code.n_modules + 1 else reach
 
 
+def code_window(code: HPCode, pixel_size, reach: float | None) -> int | None:
+    """Side (px, static) of the square window around a code's centre outside which its coverage
+    is exactly 0 (the code's circumscribed circle plus the PSF's ``reach`` and the pixel
+    aperture: every module edge a pixel there sees borders two empty cells), or None when the
+    reach or the pixel size is unknown (traced)."""
+    if reach is None:
+        return None
+    try:
+        module_px = code.module_size / float(np.asarray(pixel_size))
+    except Exception:
+        return None
+    radius = (code.n_modules / 2 * math.sqrt(2) + reach) * module_px + 1.0
+    return int(math.ceil(2 * radius)) + 2
+
+
 def window_edges(code: HPCode, reach: float | None) -> int:
     """Module edges per axis the kernel evaluates at each pixel: ⌊2R⌋ + 1 (all edges within
     R of the pixel centre), or the grid's N + 1 for ``reach`` None."""
@@ -356,25 +371,67 @@ def coverage_jacobian(code: HPCode, pose, pixel_size, psf_sigma, px, py, order: 
     return out @ wq, jac
 
 
-def scene_coverage(codes, poses, pixel_size, psf_sigma, shape, order, reaches, chunk: int):
-    """Sum of the coverages of several codes over an image of ``shape``, in row chunks."""
+def image_windows(codes, pixel_size, reaches, shape) -> tuple[tuple[int, int] | None, ...]:
+    """Per code, the (rows, cols) of its :func:`code_window` clipped to the image ``shape``, or
+    None where it is unknown or would not be smaller than the image (static)."""
+    rows, cols = int(shape[0]), int(shape[1])
+    out = []
+    for code, reach in zip(codes, reaches, strict=True):
+        side = code_window(code, pixel_size, reach)
+        win = None if side is None else (min(side, rows), min(side, cols))
+        out.append(win if win is not None and win[0] * win[1] < rows * cols else None)
+    return tuple(out)
+
+
+def _window_coverage(code, pose, pixel_size, psf_sigma, shape, window, order, reach, chunk,
+                     dtype):
+    """A code's coverage on its ``window`` (rows, cols) of the image, placed about its centre
+    and clipped into the image (the part of the code inside the image stays inside it), and
+    the window's top-left (row, col)."""
+    wr, wc = window
+    r0 = jnp.clip(jnp.floor(pose.y - wr / 2), 0, shape[0] - wr).astype(jnp.int32)
+    c0 = jnp.clip(jnp.floor(pose.x - wc / 2), 0, shape[1] - wc).astype(jnp.int32)
+    py = jnp.broadcast_to((r0 + jnp.arange(wr))[:, None], window).reshape(-1).astype(dtype)
+    px = jnp.broadcast_to((c0 + jnp.arange(wc))[None, :], window).reshape(-1).astype(dtype)
+    cov = coverage_at(code, pose, pixel_size, psf_sigma, px, py, order, reach,
+                      min(int(chunk), wr * wc))
+    return cov.reshape(window), (r0, c0)
+
+
+def scene_coverage(codes, poses, pixel_size, psf_sigma, shape, order, reaches, chunk: int,
+                   windows=None):
+    """Sum of the coverages of several codes over an image of ``shape``: in row chunks over
+    the whole image, or, for a code with a window (``windows``, from :func:`image_windows`),
+    only on the window around it (its coverage is exactly 0 outside: the same image, at the
+    cost of the window's pixels)."""
     rows, cols = shape
     dtype = jnp.result_type(pixel_size, psf_sigma, *[p.x for p in poses])
-    n_pix = rows * cols
-    n_chunks = -(-n_pix // chunk)
-    idx = jnp.arange(n_chunks * chunk).reshape(n_chunks, chunk)
-    py = (idx // cols).astype(dtype)
-    px = (idx % cols).astype(dtype)
+    windows = (None,) * len(codes) if windows is None else tuple(windows)
+    whole = [i for i, w in enumerate(windows) if w is None]
+    total = jnp.zeros(shape, dtype)
+    if whole:
+        n_pix = rows * cols
+        n_chunks = -(-n_pix // chunk)
+        idx = jnp.arange(n_chunks * chunk).reshape(n_chunks, chunk)
+        py = (idx // cols).astype(dtype)
+        px = (idx % cols).astype(dtype)
 
-    def one_chunk(xy):
-        x, y = xy
-        total = jnp.zeros(x.shape, dtype)
-        for code, pose, reach in zip(codes, poses, reaches, strict=True):
-            total = total + code_coverage(code, pose, pixel_size, psf_sigma, x, y, order, reach)
-        return total
+        def one_chunk(xy):
+            x, y = xy
+            part = jnp.zeros(x.shape, dtype)
+            for i in whole:
+                part = part + code_coverage(codes[i], poses[i], pixel_size, psf_sigma, x, y,
+                                            order, reaches[i])
+            return part
 
-    out = jax.lax.map(one_chunk, (px, py))
-    return out.reshape(-1)[:n_pix].reshape(rows, cols)
+        total = jax.lax.map(one_chunk, (px, py)).reshape(-1)[:n_pix].reshape(rows, cols)
+    for i, window in enumerate(windows):
+        if window is not None:
+            cov, start = _window_coverage(codes[i], poses[i], pixel_size, psf_sigma, shape,
+                                          window, order, reaches[i], chunk, dtype)
+            part = jax.lax.dynamic_slice(total, start, window)
+            total = jax.lax.dynamic_update_slice(total, part + cov, start)
+    return total
 
 
 def chunk_size(n_pix: int, order: int, codes, reaches, n_tangents: int = 0,
@@ -420,7 +477,7 @@ def saturation_level(camera):
 
 def noise_free_image(codes: Sequence[HPCode], poses, shape, *, pixel_size, psf_sigma,
                      background, contrast, sign, quadrature: int, reaches,
-                     chunk: int | None = None, saturation=None):
+                     chunk: int | None = None, saturation=None, windows=None):
     """Noise-free signal (DN) of a scene of codes on a ``shape`` image.
 
     ``background + sign·contrast·coverage``, clipped at ``saturation`` (DN, the full well) when
@@ -436,12 +493,15 @@ def noise_free_image(codes: Sequence[HPCode], poses, shape, *, pixel_size, psf_s
     reaches : per code, the PSF's reach in modules (static float) or None (whole grid); see
         :func:`window_reach`.
     chunk : pixels per chunk (static); None: :func:`chunk_size` without tangents.
+    windows : per code, its window (rows, cols) or None (static; :func:`image_windows`): a
+        code with a window is evaluated on it only (the same image). None: the whole image
+        for every code.
     """
     shape = (int(shape[0]), int(shape[1]))
     if chunk is None:
         chunk = chunk_size(shape[0] * shape[1], quadrature, codes, reaches)
     cov = scene_coverage(tuple(codes), list(poses), pixel_size, psf_sigma, shape, quadrature,
-                         tuple(reaches), int(chunk))
+                         tuple(reaches), int(chunk), windows)
     return signal_levels(cov, background, contrast, sign, saturation)
 
 

@@ -12,17 +12,17 @@ import numpy as np
 from .._pose import Pose
 from ..layout import HPCode
 from ._camera import Camera
-from ._forward import chunk_size, noise_free_image, window_reach
+from ._forward import chunk_size, image_windows, noise_free_image, window_reach
 from ._sensor import expose
 from ._validate import check_finite, check_memory
 
 
 @eqx.filter_jit
-def _render_one(codes, poses, camera, key, reaches, chunk):
+def _render_one(codes, poses, camera, key, reaches, chunk, windows):
     signal = noise_free_image(
         codes, poses, camera.shape, pixel_size=camera.pixel_size, psf_sigma=camera.psf_sigma,
         background=camera.background, contrast=camera.contrast, sign=camera.sign,
-        quadrature=camera.quadrature, reaches=reaches, chunk=chunk)
+        quadrature=camera.quadrature, reaches=reaches, chunk=chunk, windows=windows)
     return expose(signal, camera, key)
 
 
@@ -92,6 +92,10 @@ def render_image(
     The image (DN), ``camera.shape``; with a batched pose (fields of shape ``(B,)``), a batch
     ``(B, rows, cols)`` rendered under one compiled ``vmap`` (a single key is split per image).
 
+    Each code is evaluated only on the square window around it outside which its coverage is
+    exactly 0 (its circumscribed circle plus the PSF's reach), where that is smaller than the
+    frame: the cost grows with the codes' area, not the frame's.
+
     Differentiable in pose, ``pixel_size``, ``psf_sigma``, ``background`` and ``contrast``
     (``jax.grad`` and ``jax.jacfwd``); jit-compiled; usable under ``jax.vmap``.
 
@@ -106,16 +110,19 @@ def render_image(
     poses = [Pose(*(jnp.broadcast_to(jnp.asarray(f), batch) for f in (p.x, p.y, p.theta)))
              for p in poses]
     reaches = tuple(window_reach(c, camera.pixel_size, camera.psf_sigma) for c in codes)
+    # each code evaluated on the window around it where that is smaller than the image
+    windows = image_windows(codes, camera.pixel_size, reaches, camera.shape)
     n_pix = camera.shape[0] * camera.shape[1]
     if batch == ():
         chunk = chunk_size(n_pix, camera.quadrature, codes, reaches)
-        return _render_one(codes, poses, camera, key, reaches, chunk)
+        return _render_one(codes, poses, camera, key, reaches, chunk, windows)
     (size,) = batch
     if key is not None and jnp.ndim(jax.random.key_data(key) if _is_typed_key(key) else key) == 1:
         key = jax.random.split(key, size)
     # vmap multiplies every per-chunk intermediate by the batch size: keep within the budget
     chunk = chunk_size(n_pix, camera.quadrature, codes, reaches, batch=size)
-    return jax.vmap(lambda ps, k: _render_one(codes, ps, camera, k, reaches, chunk))(poses, key)
+    return jax.vmap(lambda ps, k: _render_one(codes, ps, camera, k, reaches, chunk, windows))(
+        poses, key)
 
 
 def _is_typed_key(key) -> bool:
