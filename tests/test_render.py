@@ -117,16 +117,17 @@ def test_kernel_derivatives_in_closed_form(code):
     differences, and so do their own derivatives (the CRLB's gradient differentiates them)."""
     q0 = jnp.asarray([19.6, 20.3, 0.4, 1.0, 1.1, 0.0])
     f, jac = _kernel_jacobian(code, 1.1, q0)
+    f = jax.jit(f)  # one compilation for the 12 differences
     steps = np.array([1e-5, 1e-5, 1e-6, 1e-6, 1e-5, 1e-5])
     for j, h in enumerate(steps):
         e = jnp.zeros(6).at[j].set(h)
         fd = (f(q0 + e) - f(q0 - e)) / (2 * h)
         assert float(jnp.abs(jac[:, j] - fd).max()) <= 1e-5 * float(jnp.abs(fd).max()) + 1e-9, j
     # second order: ∂/∂θ of Σ (∂cov/∂x)², against a central difference of the Jacobian
-    g = jax.grad(lambda q: jnp.sum(jax.jacfwd(f)(q)[:, 0] ** 2))(q0)[2]
+    squares = jax.jit(lambda q: jnp.sum(jax.jacfwd(f)(q)[:, 0] ** 2))
+    g = jax.jit(jax.grad(squares))(q0)[2]
     e = jnp.zeros(6).at[2].set(1e-5)
-    fd = (jnp.sum(jax.jacfwd(f)(q0 + e)[:, 0] ** 2)
-          - jnp.sum(jax.jacfwd(f)(q0 - e)[:, 0] ** 2)) / 2e-5
+    fd = (squares(q0 + e) - squares(q0 - e)) / 2e-5
     assert abs(float(g - fd)) <= 1e-5 * abs(float(fd))
 
 

@@ -141,20 +141,24 @@ def test_code_leaving_the_field_of_view_is_flagged():
 
 
 @pytest.fixture(scope="module")
-def runs():
-    """Runs A, B every frame and A, B once (0.5 µm rms vibration), 70 frames, one compile:
-    the quick assembly study's set-up and key, so that its test reuses the compiled loop."""
+def study():
+    """The quick assembly study's results (runs A, B every frame and A, B once, 0.5 µm rms
+    vibration, 70 frames; then the gain tuning), computed once for the loop tests and the
+    study's outputs, and the number of times the frame body was traced meanwhile."""
     cfg = assembly.Config.quick()
     assert (cfg.initial_errors, cfg.n_frames) == ((RUN_A, RUN_B), 70)
-    setup = cfg.setup()
     before = _loop._TRACES[0]
     with warnings.catch_warnings():
         warnings.simplefilter("error", servo.ServoWarning)
-        trace = servo.simulate(setup, np.asarray([RUN_A, RUN_B, RUN_A, RUN_B], float),
-                               every_frame=np.array([True, True, False, False]),
-                               key=jax.random.key(cfg.seed))
-    traced = _loop._TRACES[0] - before
-    return setup, jax.tree.map(np.asarray, trace), traced
+        results = assembly.run(cfg, progress=False)
+    return results, _loop._TRACES[0] - before
+
+
+@pytest.fixture(scope="module")
+def runs(study):
+    """The study's set-up, its trace (numpy) and the frame-body trace count."""
+    results, traced = study
+    return results.setup, results.trace, traced
 
 
 def test_closed_loop_converges(runs):
@@ -186,7 +190,9 @@ def test_every_frame_beats_once(runs):
 
 def test_loop_is_one_compiled_scan(runs):
     _, trace, traced = runs
-    assert traced == 1  # the frame body was traced once: 70 frames × 4 runs, one program
+    # the frame body was traced once for the 4 runs × 70 frames (one program) and once for
+    # the gain tuning's differentiated loop
+    assert traced == 2
 
 
 def test_gain_gradient_matches_finite_difference():
@@ -212,11 +218,15 @@ def test_gain_gradient_matches_finite_difference():
 # -- the study -------------------------------------------------------------------------------
 
 
-def test_assembly_study_quick(tmp_path, capsys):
+def test_assembly_study_quick(study, tmp_path, capsys, monkeypatch):
     cfg = assembly.Config.quick()
     assert dataclasses.is_dataclass(cfg)
     with pytest.raises(dataclasses.FrozenInstanceError):
         cfg.seed = 3
+    results, _ = study
+    assert results.config == cfg
+    # main's outputs from the results computed once (the fixture ran assembly.run on this cfg)
+    monkeypatch.setattr(assembly, "run", lambda config, progress=None: results)
     paths = assembly.main(quick=True, out=tmp_path)
     assert [p.name for p in paths] == ["assembly.csv", "assembly.png"]
     assert all(p.is_file() and p.stat().st_size > 0 for p in paths)

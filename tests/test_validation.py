@@ -241,7 +241,9 @@ def test_calibrate_any_unit_same_relative_answer(scale):
     assert r.status == "ok"
     assert float(r.k) * scale == pytest.approx(float(ref.k), rel=1e-9)
     assert float(r.k_se) * scale == pytest.approx(float(ref.k_se), rel=1e-9)
-    assert float(r.offset) == pytest.approx(float(ref.offset), rel=1e-9)
+    # the intercept to 1e-7 of its standard error (it is near 0 in units of the slope's)
+    assert float(r.offset) == pytest.approx(float(ref.offset), rel=1e-9,
+                                            abs=1e-7 * float(ref.offset_se))
 
 
 def test_calibrate_vmapped_constant_displacement_is_not_ok():
