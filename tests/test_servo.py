@@ -199,11 +199,12 @@ def test_gain_gradient_matches_finite_difference():
     # the quick study's tuning runs (its compiled value-and-slope is shared with the study)
     cfg = assembly.Config.quick()
     setup = cfg.setup(cfg.tune_frames)
-    e0 = jnp.asarray(cfg.tune_error)
+    dtype = setup.offset.dtype
+    e0 = jnp.asarray(cfg.tune_error, dtype)
     key = jax.random.key(cfg.seed + 1)
 
-    def f(lg):
-        return _tune._value_and_slope(setup, e0, jnp.asarray(True), key, jnp.asarray(lg),
+    def f(lg):  # the arguments as tune_gain passes them (strong dtypes): one compilation
+        return _tune._value_and_slope(setup, e0, jnp.asarray(True), key, jnp.asarray(lg, dtype),
                                       tuple(float(t) for t in servo.TOLERANCE))
 
     lg = float(np.log(5.0))
