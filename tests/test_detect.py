@@ -391,7 +391,7 @@ def test_noisy_small_frames(monkeypatch):
     assert _noisy_set(range(1, 7)) == (6, 6, 0)
 
 
-@pytest.mark.slow  # ≈ 45 min on one core: render_image compiles once per marker ID
+@pytest.mark.slow  # 1000 renders and detections
 def test_noisy_small_frames_acceptance():
     """1000 noisy frames: every code located, ≥ 98 % ok with the right ID, no wrong ID ok
     (measured: 1000 located, 994 ok with the right ID, 6 id-uncertain with the right ID and

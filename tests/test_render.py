@@ -416,6 +416,21 @@ def test_noise_only_with_key_and_reproducible():
 # (e) vmap over poses, one compilation; batched poses
 
 
+def test_codes_differing_in_id_share_one_compilation():
+    """The module grid is an input of the compiled renderer: another ID, no compilation; each
+    image that of its own code (its modules read back from the rendered image)."""
+    cam = Camera((64, 64), pixel_size=1.0, psf_sigma=0.8, contrast=100.0)
+    pose = _pose(32.2, 31.9, 0.0)
+    render_image(HPCode(21, 4.0, 0), pose, cam).block_until_ready()
+    with count_compiles() as compiled:
+        imgs = {i: np.asarray(render_image(HPCode(21, 4.0, i), pose, cam)) for i in (1, 5, 7)}
+    assert len(compiled) == 0
+    centre = np.rint(2.0 * (np.arange(21) - 10)).astype(int)  # 2 px modules, centres (px)
+    for i, img in imgs.items():
+        levels = img[np.rint(31.9 + centre).astype(int)][:, np.rint(32.2 + centre).astype(int)]
+        assert np.array_equal(levels > 50.0, HPCode(21, 4.0, i).modules), i
+
+
 def test_vmap_equals_loop_in_one_compilation():
     cam = Camera((40, 44), pixel_size=1.0, psf_sigma=0.6, background=20.0, contrast=300.0)
     rng = np.random.default_rng(11)

@@ -282,7 +282,7 @@ def _grid_nodes_jvp(low, primals, tangents):
 
 
 def code_coverage(code: HPCode, pose, pixel_size, psf_sigma, px, py, order: int,
-                  reach: float | None, low: bool = False):
+                  reach: float | None, low: bool = False, modules=None):
     """Pixel-integrated, PSF-blurred coverage (0…1) of one code at pixel centres (px, py).
 
     ``px, py`` are flat arrays (px) of the same shape; ``pose`` a scalar :class:`Pose`;
@@ -295,13 +295,18 @@ def code_coverage(code: HPCode, pose, pixel_size, psf_sigma, px, py, order: int,
     kept), the erf, exp and edge sums in float32: each node's value and derivatives are then
     within ≈ 5e-7 (absolute, of a unit contrast) of the float64 ones, several times faster
     (the fit's model, :func:`hpjax.refine`).
+
+    ``modules``: the code's N×N module grid as an array (a traced input: codes that differ
+    only in their ID then share one compilation) instead of the constant ``code.modules``;
+    for codes without :meth:`~hpjax.HPCode.grid_factors` only.
     """
-    kernel, args, _ = _node_setup(code, pose, pixel_size, psf_sigma, px, py, order, reach, low)
+    kernel, args, _ = _node_setup(code, pose, pixel_size, psf_sigma, px, py, order, reach, low,
+                                  modules)
     return kernel(*args[:-1]) @ args[-1]
 
 
 def _node_setup(code: HPCode, pose, pixel_size, psf_sigma, px, py, order: int,
-                reach: float | None, low: bool):
+                reach: float | None, low: bool, modules=None):
     """The node kernel (:func:`_separable_nodes` or :func:`_grid_nodes`) of one code at pixel
     centres (px, py), its arguments (nodes a, b (P, Q) in modules, σ in modules, window
     starts and edge weights; the last, the quadrature weights (Q,), is not a kernel argument
@@ -343,7 +348,7 @@ def _node_setup(code: HPCode, pose, pixel_size, psf_sigma, px, py, order: int,
         (da, ca), (db, cb) = weights(factors[1], col0), weights(factors[0], row0)
         return (functools.partial(_separable_nodes, low),
                 (a, b, sigma_m, col0, row0, da, db, ca, cb, wq), geometry)
-    grid = jnp.pad(jnp.asarray(code.modules, dtype), pad)
+    grid = jnp.pad(jnp.asarray(code.modules if modules is None else modules, dtype), pad)
     span = jnp.arange(m + 1)
     block = grid[(row0 + pad - 1)[:, None, None] + span[None, :, None],
                  (col0 + pad - 1)[:, None, None] + span[None, None, :]]  # (P, m+1, m+1)
@@ -352,13 +357,13 @@ def _node_setup(code: HPCode, pose, pixel_size, psf_sigma, px, py, order: int,
 
 
 def coverage_jacobian(code: HPCode, pose, pixel_size, psf_sigma, px, py, order: int,
-                      reach: float | None, low: bool = False):
+                      reach: float | None, low: bool = False, modules=None):
     """:func:`code_coverage` (P,) and its derivatives (P, 5) in x, y (px), θ (rad), the pixel
     size and σ (px), in closed form: one pass over the nodes, the chain rule through the node
     coordinates done per pixel (∂a/∂x = −cos θ·k, ∂a/∂θ = b − N/2, ∂a/∂s = (a − N/2)/s, …,
     k = modules per px), instead of one forward-mode tangent per parameter."""
     kernel, args, (c, s, scale) = _node_setup(code, pose, pixel_size, psf_sigma, px, py, order,
-                                              reach, low)
+                                              reach, low, modules)
     parts = _separable_parts if kernel.func is _separable_nodes else _grid_parts
     out, g_a, g_b, g_s = parts(low, *args[:-1])
     a, b, sigma_m, wq = args[0], args[1], args[2], args[-1]
@@ -384,7 +389,7 @@ def image_windows(codes, pixel_size, reaches, shape) -> tuple[tuple[int, int] | 
 
 
 def _window_coverage(code, pose, pixel_size, psf_sigma, shape, window, order, reach, chunk,
-                     dtype):
+                     dtype, modules=None):
     """A code's coverage on its ``window`` (rows, cols) of the image, placed about its centre
     and clipped into the image (the part of the code inside the image stays inside it), and
     the window's top-left (row, col)."""
@@ -394,19 +399,21 @@ def _window_coverage(code, pose, pixel_size, psf_sigma, shape, window, order, re
     py = jnp.broadcast_to((r0 + jnp.arange(wr))[:, None], window).reshape(-1).astype(dtype)
     px = jnp.broadcast_to((c0 + jnp.arange(wc))[None, :], window).reshape(-1).astype(dtype)
     cov = coverage_at(code, pose, pixel_size, psf_sigma, px, py, order, reach,
-                      min(int(chunk), wr * wc))
+                      min(int(chunk), wr * wc), modules=modules)
     return cov.reshape(window), (r0, c0)
 
 
 def scene_coverage(codes, poses, pixel_size, psf_sigma, shape, order, reaches, chunk: int,
-                   windows=None):
+                   windows=None, grids=None):
     """Sum of the coverages of several codes over an image of ``shape``: in row chunks over
     the whole image, or, for a code with a window (``windows``, from :func:`image_windows`),
     only on the window around it (its coverage is exactly 0 outside: the same image, at the
-    cost of the window's pixels)."""
+    cost of the window's pixels). ``grids``: per code, its module grid as an array or None
+    (``code.modules``; see :func:`code_coverage`)."""
     rows, cols = shape
     dtype = jnp.result_type(pixel_size, psf_sigma, *[p.x for p in poses])
     windows = (None,) * len(codes) if windows is None else tuple(windows)
+    grids = (None,) * len(codes) if grids is None else tuple(grids)
     whole = [i for i, w in enumerate(windows) if w is None]
     total = jnp.zeros(shape, dtype)
     if whole:
@@ -421,14 +428,14 @@ def scene_coverage(codes, poses, pixel_size, psf_sigma, shape, order, reaches, c
             part = jnp.zeros(x.shape, dtype)
             for i in whole:
                 part = part + code_coverage(codes[i], poses[i], pixel_size, psf_sigma, x, y,
-                                            order, reaches[i])
+                                            order, reaches[i], modules=grids[i])
             return part
 
         total = jax.lax.map(one_chunk, (px, py)).reshape(-1)[:n_pix].reshape(rows, cols)
     for i, window in enumerate(windows):
         if window is not None:
             cov, start = _window_coverage(codes[i], poses[i], pixel_size, psf_sigma, shape,
-                                          window, order, reaches[i], chunk, dtype)
+                                          window, order, reaches[i], chunk, dtype, grids[i])
             part = jax.lax.dynamic_slice(total, start, window)
             total = jax.lax.dynamic_update_slice(total, part + cov, start)
     return total
@@ -448,19 +455,21 @@ def chunk_size(n_pix: int, order: int, codes, reaches, n_tangents: int = 0,
 
 
 def coverage_at(code: HPCode, pose, pixel_size, psf_sigma, px, py, order: int,
-                reach: float | None, chunk: int, low: bool = False, jacobian: bool = False):
+                reach: float | None, chunk: int, low: bool = False, jacobian: bool = False,
+                modules=None):
     """:func:`code_coverage` at flat pixel centres ``px, py`` (px), ``chunk`` pixels at a time;
-    with ``jacobian``, :func:`coverage_jacobian` (the coverage and its (P, 5) derivatives)."""
+    with ``jacobian``, :func:`coverage_jacobian` (the coverage and its (P, 5) derivatives);
+    ``modules`` as in :func:`code_coverage`."""
     fn = coverage_jacobian if jacobian else code_coverage
     n = px.shape[0]
     ch = min(int(chunk), n)
     n_chunks = -(-n // ch)
     if n_chunks == 1:
-        return fn(code, pose, pixel_size, psf_sigma, px, py, order, reach, low)
+        return fn(code, pose, pixel_size, psf_sigma, px, py, order, reach, low, modules)
     pad = n_chunks * ch - n
     xy = (jnp.pad(px, (0, pad)).reshape(n_chunks, ch), jnp.pad(py, (0, pad)).reshape(n_chunks, ch))
     out = jax.lax.map(lambda a: fn(code, pose, pixel_size, psf_sigma, a[0], a[1], order, reach,
-                                   low), xy)
+                                   low, modules), xy)
     return jax.tree.map(lambda v: v.reshape(-1, *v.shape[2:])[:n], out)
 
 
@@ -477,7 +486,7 @@ def saturation_level(camera):
 
 def noise_free_image(codes: Sequence[HPCode], poses, shape, *, pixel_size, psf_sigma,
                      background, contrast, sign, quadrature: int, reaches,
-                     chunk: int | None = None, saturation=None, windows=None):
+                     chunk: int | None = None, saturation=None, windows=None, grids=None):
     """Noise-free signal (DN) of a scene of codes on a ``shape`` image.
 
     ``background + sign·contrast·coverage``, clipped at ``saturation`` (DN, the full well) when
@@ -496,12 +505,14 @@ def noise_free_image(codes: Sequence[HPCode], poses, shape, *, pixel_size, psf_s
     windows : per code, its window (rows, cols) or None (static; :func:`image_windows`): a
         code with a window is evaluated on it only (the same image). None: the whole image
         for every code.
+    grids : per code, its module grid as an array (traced: codes that differ only in their
+        ID share one compilation) or None (``code.modules``, a constant); None: all constant.
     """
     shape = (int(shape[0]), int(shape[1]))
     if chunk is None:
         chunk = chunk_size(shape[0] * shape[1], quadrature, codes, reaches)
     cov = scene_coverage(tuple(codes), list(poses), pixel_size, psf_sigma, shape, quadrature,
-                         tuple(reaches), int(chunk), windows)
+                         tuple(reaches), int(chunk), windows, grids)
     return signal_levels(cov, background, contrast, sign, saturation)
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 
 import equinox as eqx
@@ -18,11 +19,12 @@ from ._validate import check_finite, check_memory
 
 
 @eqx.filter_jit
-def _render_one(codes, poses, camera, key, reaches, chunk, windows):
+def _render_one(codes, poses, camera, key, reaches, chunk, windows, grids):
     signal = noise_free_image(
         codes, poses, camera.shape, pixel_size=camera.pixel_size, psf_sigma=camera.psf_sigma,
         background=camera.background, contrast=camera.contrast, sign=camera.sign,
-        quadrature=camera.quadrature, reaches=reaches, chunk=chunk, windows=windows)
+        quadrature=camera.quadrature, reaches=reaches, chunk=chunk, windows=windows,
+        grids=grids)
     return expose(signal, camera, key)
 
 
@@ -112,17 +114,35 @@ def render_image(
     reaches = tuple(window_reach(c, camera.pixel_size, camera.psf_sigma) for c in codes)
     # each code evaluated on the window around it where that is smaller than the image
     windows = image_windows(codes, camera.pixel_size, reaches, camera.shape)
+    codes, grids = _traced_grids(codes)
     n_pix = camera.shape[0] * camera.shape[1]
     if batch == ():
         chunk = chunk_size(n_pix, camera.quadrature, codes, reaches)
-        return _render_one(codes, poses, camera, key, reaches, chunk, windows)
+        return _render_one(codes, poses, camera, key, reaches, chunk, windows, grids)
     (size,) = batch
     if key is not None and jnp.ndim(jax.random.key_data(key) if _is_typed_key(key) else key) == 1:
         key = jax.random.split(key, size)
     # vmap multiplies every per-chunk intermediate by the batch size: keep within the budget
     chunk = chunk_size(n_pix, camera.quadrature, codes, reaches, batch=size)
-    return jax.vmap(lambda ps, k: _render_one(codes, ps, camera, k, reaches, chunk, windows))(
+    return jax.vmap(
+        lambda ps, k: _render_one(codes, ps, camera, k, reaches, chunk, windows, grids))(
         poses, key)
+
+
+def _traced_grids(codes):
+    """The codes as the compiled renderer's static arguments, and their module grids as
+    arrays: an :class:`HPCode` stands in as its ID-0 twin with its own grid passed as an
+    array, so that codes differing only in their ID share one compilation (separable grids,
+    e.g. :class:`hpjax.DotPatch`, stay constant)."""
+    static, grids = [], []
+    for c in codes:
+        if c.grid_factors() is not None:
+            static.append(c)
+            grids.append(None)
+            continue
+        grids.append(jnp.asarray(c.modules))
+        static.append(dataclasses.replace(c, marker_id=0) if type(c) is HPCode else c)
+    return tuple(static), tuple(grids)
 
 
 def _is_typed_key(key) -> bool:
