@@ -4,9 +4,9 @@ x64 on, implicit rank promotion is an error, four CPU devices so sharding code i
 jaxtyping shape annotations checked at run time (beartype) for every hpjax module.
 
 Compilation is most of the default run's time, so unless ``XLA_FLAGS`` is set the run uses
-XLA:CPU's classic loop emitters and LLVM optimisation level 1 (:data:`FAST_COMPILE_FLAGS`):
-compiles ≈ 40 % shorter, the same arithmetic (results agree to rounding), no slower to run here.
-``XLA_FLAGS= pytest`` runs with XLA's defaults.
+XLA:CPU's classic loop emitters and LLVM optimisation level 1 (compiles ≈ 40 % shorter, the same
+arithmetic to rounding) and one thread per worker (the xdist workers already fill the cores):
+``FAST_TEST_FLAGS``. ``XLA_FLAGS= pytest`` runs with XLA's defaults.
 """
 
 import functools
@@ -14,8 +14,9 @@ import os
 import shutil
 import tempfile
 
-FAST_COMPILE_FLAGS = "--xla_cpu_use_fusion_emitters=false --xla_backend_optimization_level=1"
-os.environ.setdefault("XLA_FLAGS", FAST_COMPILE_FLAGS)
+FAST_TEST_FLAGS = ("--xla_cpu_use_fusion_emitters=false --xla_backend_optimization_level=1 "
+                   "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
+os.environ.setdefault("XLA_FLAGS", FAST_TEST_FLAGS)
 # the hpjax command's persistent compilation cache in a folder of this run only (shared by the
 # command's subprocesses and the xdist workers, which inherit the variable), never the user's
 _OWN_CACHE = "HPJAX_CACHE_DIR" not in os.environ
