@@ -90,7 +90,7 @@ def _noisy_sweep(n, seed, with_refine):
 def test_noisy_images_against_the_crlb():
     """detect ≤ 1.4× the CRLB in x, y and ≤ 1.8× in θ; refine ≤ 1.1× (200 images)."""
     ratio, ratio_refined, found, wrong_id = _noisy_sweep(200, seed=1, with_refine=True)
-    assert found >= 196 and wrong_id <= 3, (found, wrong_id)  # measured 199 and 2
+    assert found >= 196 and wrong_id <= 3, (found, wrong_id)  # measured 200 and 0
     assert np.all(ratio[:2] <= 1.4) and ratio[2] <= 1.8, ratio
     assert np.all(ratio_refined <= 1.1), ratio_refined
 
