@@ -371,7 +371,6 @@ def test_noisy_small_frames(monkeypatch):
     """Every code located with no labelling search (the ring-model scan finds it), ok with
     the right ID; the ID's error probability reported. The found code's own finders make no
     two-finder hypotheses (each would cost an estimate, and a compilation per N)."""
-    from hpjax.estimate import _detect
     from hpjax.estimate._finder_scan import Pyramid, scan_finders
     from hpjax.estimate._finders import group_triples
     img, truth, marker_id = _noisy_frame(0)
@@ -384,8 +383,9 @@ def test_noisy_small_frames(monkeypatch):
     monkeypatch.setattr(_detect, "pair_codes", lambda fs, **kw: paired.extend(fs)
                         or pair_codes(fs, **kw))
     (m,) = detect(img, period=8.0)
-    assert not any(_detect._within_code(m, f.x, f.y) for f in paired)
-    assert all(_detect._within_code(m, f.x, f.y) for f in code.finders)
+    assert not np.any(_detect._within_code(m, [f.x for f in paired], [f.y for f in paired]))
+    assert np.all(_detect._within_code(m, [f.x for f in code.finders],
+                                       [f.y for f in code.finders]))
     assert m.ok and m.id == marker_id and 0 <= m.quality["id_error_probability"] < 1e-2
     assert 100 < m.quality["module_noise"] < 250  # ≈ 650 DN / 4 px over a 4 px module
     assert _noisy_set(range(1, 7)) == (6, 6, 0)

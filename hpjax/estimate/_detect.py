@@ -402,10 +402,12 @@ def _confirms(code: CoarseCode, res: dict, reading) -> bool:
 
 def _two_finder_markers(img, finders, found: list[Marker], *args) -> list[Marker]:
     """Markers of codes with two of ``finders`` visible, away from the ``found`` codes."""
-    def free(f):  # outside every found code's square (its own finders are inside)
-        return not any(_within_code(m, f.x, f.y) for m in found)
-
-    hyps = [h for h in pair_codes([f for f in finders if free(f)], n_modules=args[1])
+    # the finders outside every found code's square (its own finders are inside)
+    taken = np.zeros(len(finders), bool)
+    for m in found:
+        taken |= _within_code(m, [f.x for f in finders], [f.y for f in finders])
+    free = [f for f, t in zip(finders, taken, strict=True) if not t]
+    hyps = [h for h in pair_codes(free, n_modules=args[1])
             if _inside(img.shape, h, MEASURE_MARGIN)]
     if not hyps:
         return []
@@ -419,13 +421,11 @@ def _two_finder_markers(img, finders, found: list[Marker], *args) -> list[Marker
     return out
 
 
-def _within_code(m: Marker, x: float, y: float) -> bool:
-    """(x, y) (px) lies within the marker's code square, half a module of margin included."""
-    module = m.period / m.pixel_size / 2
-    dx, dy = x - float(m.pose.x), y - float(m.pose.y)
-    ct, st = math.cos(float(m.pose.theta)), math.sin(float(m.pose.theta))
-    u, v = ct * dx + st * dy, -st * dx + ct * dy
-    return max(abs(u), abs(v)) <= (m.n_modules / 2 + 0.5) * module
+def _within_code(m: Marker, xs, ys) -> np.ndarray:
+    """Which image points (xs, ys) (px) lie within the marker's code square, half a module of
+    margin included (code-frame coordinates, physical units)."""
+    u, v = m.pose.to_code(np.asarray(xs, float), np.asarray(ys, float), m.pixel_size)
+    return np.asarray(np.maximum(np.abs(u), np.abs(v)) <= (m.n_modules / 2 + 0.5) * m.period / 2)
 
 
 def _code_region(img, code: CoarseCode) -> np.ndarray:
