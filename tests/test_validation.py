@@ -14,7 +14,7 @@ import pytest
 import hpjax
 from hpjax import sensor
 from hpjax.estimate._marker import Marker
-from hpjax.estimate._saturation import flag_saturated
+from hpjax.estimate._saturation import flag_saturated, full_scale_level
 
 CODE = hpjax.HPCode(17, period=6.0)
 TRUE = hpjax.Pose(40.3, 39.6, 0.1)
@@ -229,6 +229,13 @@ def test_flag_saturated_needs_a_full_scale():
     assert flag_saturated(img, [mk]) == [mk]
     (flagged,) = flag_saturated(np.full((80, 80), 4095.0), [mk])
     assert flagged.status == "saturated" and flagged.quality["saturated_fraction"] == 1.0
+    # non-finite pixels do not hide the full scale, nor make one
+    for bad in (np.nan, np.inf, -np.inf):
+        img = np.full((80, 80), 4095.0)
+        img[3, 5] = bad
+        assert full_scale_level(img) == 4095.0
+    assert full_scale_level(np.full((4, 4), np.nan)) is None
+    assert full_scale_level(np.full((4, 4), np.inf)) is None
 
 
 @pytest.mark.parametrize("scale", [1e300, 1e-150, 1e-6])

@@ -28,10 +28,14 @@ def full_scale_level(image) -> float | None:
     """The full scale (DN) an image was clipped at, when it can be told: its maximum if that is
     2**b − 1 for b in 8, 10, 12, 14, 16 (an integer image of that depth), else None."""
     img = np.asarray(image)
-    finite = img[np.isfinite(img)] if np.issubdtype(img.dtype, np.floating) else img
-    if finite.size == 0:
+    if img.size == 0:
         return None
-    top = float(np.max(finite))
+    top = float(np.max(img))  # one pass; the finite pixels are gathered only when needed
+    if not math.isfinite(top):
+        finite = img[np.isfinite(img)]
+        if finite.size == 0:
+            return None
+        top = float(np.max(finite))
     return top if top in FULL_SCALES else None
 
 
@@ -78,6 +82,8 @@ def flag_saturated(image, markers: list[Marker], level: float | None = None) -> 
     ``level`` : the full scale (DN); None: :func:`full_scale_level` of the image (nothing is
     flagged when it cannot be told).
     """
+    if not any(mk.status in (STATUS_OK, "id-uncertain") for mk in markers):
+        return markers
     level = full_scale_level(image) if level is None else float(level)
     if level is None:
         return markers
