@@ -15,6 +15,12 @@ def wrap_angle(theta: ArrayLike) -> Array:
     return jnp.pi - jnp.mod(jnp.pi - theta, 2 * jnp.pi)
 
 
+def _array_module(*values):
+    """numpy when no value is a JAX array (host callers pay no dispatch per operation), else
+    jax.numpy (JAX arrays, tracers under jit)."""
+    return jnp if any(isinstance(v, jax.Array) for v in values) else np
+
+
 class Pose(eqx.Module):
     """Image pose of an HP code.
 
@@ -81,21 +87,28 @@ class Pose(eqx.Module):
         a = jnp.asarray(a)
         return cls(a[..., 0], a[..., 1], a[..., 2])
 
-    def to_image(self, u: ArrayLike, v: ArrayLike, pixel_size: ArrayLike) -> tuple[Array, Array]:
+    def to_image(self, u: ArrayLike, v: ArrayLike,
+                 pixel_size: ArrayLike) -> tuple[ArrayLike, ArrayLike]:
         """Image coordinates (px) of code-frame points (u, v) (physical units).
 
-        ``[x, y] + R(θ)·[u, v] / s`` with s the pixel size (physical units per px).
+        ``[x, y] + R(θ)·[u, v] / s`` with s the pixel size (physical units per px). numpy
+        arrays (or floats) when no input is a JAX array, JAX arrays otherwise (as in
+        :meth:`to_code`).
         """
-        c, s_ = jnp.cos(self.theta), jnp.sin(self.theta)
-        u = jnp.asarray(u) / pixel_size
-        v = jnp.asarray(v) / pixel_size
+        xp = _array_module(self.x, self.y, self.theta, u, v, pixel_size)
+        c, s_ = xp.cos(self.theta), xp.sin(self.theta)
+        u = xp.asarray(u) / pixel_size
+        v = xp.asarray(v) / pixel_size
         return self.x + c * u - s_ * v, self.y + s_ * u + c * v
 
-    def to_code(self, px: ArrayLike, py: ArrayLike, pixel_size: ArrayLike) -> tuple[Array, Array]:
-        """Code-frame coordinates (physical units) of image points (px)."""
-        c, s_ = jnp.cos(self.theta), jnp.sin(self.theta)
-        dx = jnp.asarray(px) - self.x
-        dy = jnp.asarray(py) - self.y
+    def to_code(self, px: ArrayLike, py: ArrayLike,
+                pixel_size: ArrayLike) -> tuple[ArrayLike, ArrayLike]:
+        """Code-frame coordinates (physical units) of image points (px): numpy when no input
+        is a JAX array (host code), JAX arrays otherwise (traceable)."""
+        xp = _array_module(self.x, self.y, self.theta, px, py, pixel_size)
+        c, s_ = xp.cos(self.theta), xp.sin(self.theta)
+        dx = xp.asarray(px) - self.x
+        dy = xp.asarray(py) - self.y
         return (c * dx + s_ * dy) * pixel_size, (-s_ * dx + c * dy) * pixel_size
 
     def relative(self, other: Pose, scale: ArrayLike = 1.0) -> Pose:
