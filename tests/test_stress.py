@@ -33,6 +33,13 @@ def test_stress_quick(kind, quarter_turns):
     _check(kind, 0, quarter_turns)
 
 
+def test_two_finders_found_before_the_smoothing_retries_are_paired():
+    """A noisy frame whose third finder two scratches cross: the smoothed retries find no
+    triple, and the two finders of the first search (not of the last retry) still give the
+    code with its lattice."""
+    _check("scratches", 1, 0)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("kind", stress.CLASSES)
 def test_stress_all_classes(kind):

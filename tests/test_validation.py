@@ -226,7 +226,13 @@ def test_flag_saturated_needs_a_full_scale():
     """An image whose maximum is not a full scale (2**b − 1) is never flagged."""
     img = np.full((80, 80), 2500.0)
     mk = _marker()
-    assert flag_saturated(img, [mk]) == [mk]
+    (kept,) = flag_saturated(img, [mk])
+    assert kept.status == mk.status and kept.quality["saturated_fraction"] == 0.0
+    # the code's pixels 1 DN below a full scale that another object reaches: not clipped
+    img = np.full((80, 80), 4094.0)
+    img[:3, :3] = 4095.0
+    (kept,) = flag_saturated(img, [mk])
+    assert kept.status == mk.status and kept.quality["saturated_fraction"] == 0.0
     (flagged,) = flag_saturated(np.full((80, 80), 4095.0), [mk])
     assert flagged.status == "saturated" and flagged.quality["saturated_fraction"] == 1.0
     # non-finite pixels do not hide the full scale, nor make one

@@ -298,9 +298,10 @@ def _detect_markers(image, *, period, n_modules, polarity, snapshot, config, min
     if not coarse and "smoothing" not in options and noise_to_range(img) >= 0.02:
         # noisy image and nothing found: noise breaks rings at random, so try other scales
         for smoothing in (1.5, 1.0, 2.5):
-            finders = find_finders(img, polarity=polarity, smoothing=smoothing, **options)
-            coarse = group_triples(finders, n_modules=n_modules)
-            if coarse:
+            retry = find_finders(img, polarity=polarity, smoothing=smoothing, **options)
+            coarse = group_triples(retry, n_modules=n_modules)
+            if coarse:  # else the two-finder search below pairs the first search's finders
+                finders = retry
                 break
     markers = _markers(img, coarse, *args)
     return _sorted(markers + _two_finder_markers(img, finders, markers, *args))

@@ -51,8 +51,8 @@ def footprint(shape, marker: Marker, margin_px: float = 0.0) -> tuple[slice, sli
     c0, c1 = max(int(x - reach), 0), min(int(x + reach) + 2, shape[1])
     if r1 <= r0 or c1 <= c0:
         return slice(0, 0), slice(0, 0), np.zeros((0, 0), bool)
-    yy, xx = np.mgrid[r0:r1, c0:c1].astype(float)
-    dx, dy = xx - x, yy - y
+    dx = np.arange(c0, c1, dtype=float)[None, :] - x  # broadcast: no (rows, cols) grids
+    dy = np.arange(r0, r1, dtype=float)[:, None] - y
     u = np.cos(th) * dx + np.sin(th) * dy
     v = -np.sin(th) * dx + np.cos(th) * dy
     return slice(r0, r1), slice(c0, c1), (np.abs(u) <= half_px) & (np.abs(v) <= half_px)
@@ -65,12 +65,26 @@ def plateau(at_top):
     return at_top & (pad[1:-1, 2:] | pad[1:-1, :-2] | pad[2:, 1:-1] | pad[:-2, 1:-1])
 
 
-def saturated_fraction(image, marker: Marker, level: float) -> float:
-    """Fraction of ``marker``'s footprint pixels on a plateau at ≥ ``level`` − ½ DN."""
+def saturated_fraction(image, marker: Marker, level: float | None) -> float:
+    """Fraction of ``marker``'s footprint pixels on a plateau at ≥ ``level`` − ½ DN.
+
+    ``level`` None: the image's :func:`full_scale_level`, found only where the footprint
+    could reach one (its brightest pixel within ½ DN below a full scale of
+    :data:`FULL_SCALES`, or not finite); 0 when no full scale can be told.
+    """
     rows, cols, mask = footprint(np.shape(image), marker)
     if not mask.any():
         return 0.0
     window = np.asarray(image)[rows, cols]
+    if level is None:
+        top = float(np.max(window[mask]))
+        # the image's maximum G ≥ top: a pixel here is within ½ DN of G only if G lies in
+        # [top, top + ½], so a full scale outside that range cannot clip this code
+        if math.isfinite(top) and not any(top <= f <= top + 0.5 for f in FULL_SCALES):
+            return 0.0
+        level = full_scale_level(image)
+        if level is None:
+            return 0.0
     return float(np.mean(plateau(window >= level - 0.5)[mask]))
 
 
@@ -79,14 +93,11 @@ def flag_saturated(image, markers: list[Marker], level: float | None = None) -> 
     than :data:`SATURATED_FRACTION` of the footprint is at full scale (measured markers only:
     "ok" or "id-uncertain"; clipping is then the first thing wrong).
 
-    ``level`` : the full scale (DN); None: :func:`full_scale_level` of the image (nothing is
-    flagged when it cannot be told).
+    ``level`` : the full scale (DN); None: :func:`full_scale_level` of the image, looked for
+    only where a code's own pixels reach a full scale (the fraction is 0 when it cannot be
+    told).
     """
-    if not any(mk.status in (STATUS_OK, "id-uncertain") for mk in markers):
-        return markers
-    level = full_scale_level(image) if level is None else float(level)
-    if level is None:
-        return markers
+    level = None if level is None else float(level)
     out = []
     for mk in markers:
         if mk.status not in (STATUS_OK, "id-uncertain"):  # no measured pose to judge
