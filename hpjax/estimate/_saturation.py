@@ -65,12 +65,14 @@ def plateau(at_top):
     return at_top & (pad[1:-1, 2:] | pad[1:-1, :-2] | pad[2:, 1:-1] | pad[:-2, 1:-1])
 
 
-def saturated_fraction(image, marker: Marker, level: float | None) -> float:
+def saturated_fraction(image, marker: Marker, level: float | None,
+                       image_level=full_scale_level) -> float:
     """Fraction of ``marker``'s footprint pixels on a plateau at ≥ ``level`` − ½ DN.
 
     ``level`` None: the image's :func:`full_scale_level`, found only where the footprint
     could reach one (its brightest pixel within ½ DN below a full scale of
-    :data:`FULL_SCALES`, or not finite); 0 when no full scale can be told.
+    :data:`FULL_SCALES`, or not finite), by ``image_level(image)``; 0 when no full scale can
+    be told.
     """
     rows, cols, mask = footprint(np.shape(image), marker)
     if not mask.any():
@@ -82,7 +84,7 @@ def saturated_fraction(image, marker: Marker, level: float | None) -> float:
         # [top, top + ½], so a full scale outside that range cannot clip this code
         if math.isfinite(top) and not any(top <= f <= top + 0.5 for f in FULL_SCALES):
             return 0.0
-        level = full_scale_level(image)
+        level = image_level(image)
         if level is None:
             return 0.0
     return float(np.mean(plateau(window >= level - 0.5)[mask]))
@@ -98,12 +100,19 @@ def flag_saturated(image, markers: list[Marker], level: float | None = None) -> 
     told).
     """
     level = None if level is None else float(level)
+    known: list[float | None] = []
+
+    def image_level(img):  # one pass over the image at most, for all markers
+        if not known:
+            known.append(full_scale_level(img))
+        return known[0]
+
     out = []
     for mk in markers:
         if mk.status not in (STATUS_OK, "id-uncertain"):  # no measured pose to judge
             out.append(mk)
             continue
-        frac = saturated_fraction(image, mk, level)
+        frac = saturated_fraction(image, mk, level, image_level)
         quality = dict(mk.quality, saturated_fraction=frac)
         status = "saturated" if frac > SATURATED_FRACTION else mk.status
         out.append(dataclasses.replace(mk, status=status, quality=quality))
