@@ -454,3 +454,25 @@ def test_repair_pixels_leaves_a_clean_image_alone():
     mask[100, 200] = False
     mask[300:303, 300:303] = False
     assert np.array_equal(fixed[mask], img[mask])
+
+
+def test_impulses_are_those_of_the_neighbour_extrema():
+    """detect's impulse test (pixels beyond their 8 neighbours' range by a step) equals the
+    one from scipy's ring-footprint minimum and maximum filters (mode "nearest"), edges,
+    single rows and columns, and a pixel exactly one step below its neighbours included."""
+    from scipy import ndimage
+
+    ring = np.ones((3, 3), bool)
+    ring[1, 1] = False
+    rng = np.random.default_rng(3)
+    cases = [np.full((5, 5), 100.0)]
+    cases[0][2, 2] = 90.0
+    for shape in [(1, 1), (1, 9), (7, 1), (2, 3), (31, 24)]:
+        img = np.rint(rng.normal(size=shape) * 50 + 2000)
+        img.ravel()[rng.integers(0, img.size, 3)] = [0.0, 4095.0, 1000.0]
+        cases.append(img)
+    for img in cases:
+        for step in (2.0, 10.0, 300.0):
+            want = ((img < ndimage.minimum_filter(img, footprint=ring, mode="nearest") - step)
+                    | (img > ndimage.maximum_filter(img, footprint=ring, mode="nearest") + step))
+            np.testing.assert_array_equal(_detect._impulses(img, step), want)

@@ -117,22 +117,43 @@ def _inside(image_shape, code: CoarseCode, margin_modules: float = 1.0) -> bool:
                          code.module) >= margin_modules
 
 
+def _impulses(img: np.ndarray, step: float) -> np.ndarray:
+    """Pixels below the minimum or above the maximum of their 8 neighbours by more than
+    ``step`` (the frame extended by its edge pixels, as ``scipy.ndimage`` mode "nearest").
+
+    The neighbours' mean m₈ lies between their minimum and maximum, so an impulse differs
+    from m₈ by more than ``step`` and from the 3×3 mean m₉ = (v + 8·m₈)/9 by more than
+    8/9·``step``: only those pixels (one separable 3×3 mean, less a rounding allowance) have
+    their neighbours gathered and tested exactly.
+    """
+    rows, cols = img.shape
+    dev = ndimage.uniform_filter(img, 3, mode="nearest")
+    np.subtract(img, dev, out=dev)
+    np.abs(dev, out=dev)
+    slack = 1e-9 * (float(np.max(np.abs(img))) + abs(step))
+    r, c = np.nonzero(dev > 8 / 9 * step - slack)
+    del dev
+    out = np.zeros(img.shape, bool)
+    if len(r):
+        nb = np.stack([img[np.clip(r + dr, 0, rows - 1), np.clip(c + dc, 0, cols - 1)]
+                       for dr in (-1, 0, 1) for dc in (-1, 0, 1) if dr or dc], axis=1)
+        v = img[r, c]
+        out[r, c] = (v < nb.min(axis=1) - step) | (v > nb.max(axis=1) + step)
+    return out
+
+
 def repair_pixels(img: np.ndarray, bad: np.ndarray | None = None) -> np.ndarray:
     """The image with its defective pixels replaced by the median of their good 8 neighbours
     (clusters filled from their edges inwards): the ``bad`` ones (e.g. non-finite) and the
     impulses, pixels beyond the range of their 8 neighbours by more than a quarter of the
     1–99 % intensity range and 8σ of the pixel noise (dead and hot pixels; a blurred image's
     own extrema never stand out so). Returns ``img`` itself when none is found."""
-    footprint = np.ones((3, 3), bool)
-    footprint[1, 1] = False
     if bad is not None and bad.any():  # the impulse test on finite values
         img = np.where(bad, np.median(img[~bad]) if (~bad).any() else 0.0, img)
     lo, hi = np.percentile(img[::4, ::4], [1, 99])
     step = max(0.25 * (hi - lo), 8.0 * noise_sigma(img[::2, ::2]))
-    low = ndimage.minimum_filter(img, footprint=footprint, mode="nearest")
-    bad = (img < low - step) if bad is None else bad | (img < low - step)
-    del low
-    bad |= img > ndimage.maximum_filter(img, footprint=footprint, mode="nearest") + step
+    impulses = _impulses(img, step)
+    bad = impulses if bad is None else bad | impulses
     if not bad.any():
         return img
     out = np.where(bad, np.nan, img)
