@@ -95,9 +95,9 @@ def test_polarity_and_odd_centre():
     """Dark dots and N = 4k+3 (a gap at the centre) refer to the same centre."""
     for n in (33, 31):
         code = HPCode(n, 4.0)
-        imgs, rough, truth = _batch(code, 2, seed=2)
-        bright = estimate_phase(imgs, rough, np.full(2, 4.0), n_modules=n)
-        dark = estimate_phase(1.0 - imgs, rough, np.full(2, 4.0), n_modules=n, polarity="dark")
+        imgs, rough, truth = _batch(code, 4, seed=2)  # (N = 33: the batch of 4 of the others)
+        bright = estimate_phase(imgs, rough, np.full(4, 4.0), n_modules=n)
+        dark = estimate_phase(1.0 - imgs, rough, np.full(4, 4.0), n_modules=n, polarity="dark")
         for est in (bright, dark):
             dx, dy, *_ = _errors(est, truth, 4.0)
             assert np.max(np.abs(np.r_[dx, dy])) < 1.5e-4
@@ -106,13 +106,13 @@ def test_polarity_and_odd_centre():
 
 def test_per_direction_figures(ideal):
     code, imgs, rough, truth = ideal
-    est = estimate_phase(imgs[:2], Pose(rough.x[:2], rough.y[:2], rough.theta[:2]), np.full(2, 4.0),
-                   n_modules=33)
+    est = estimate_phase(imgs[:4], Pose(rough.x[:4], rough.y[:4], rough.theta[:4]), np.full(4, 4.0),
+                         n_modules=33)
     for name in ("period_u", "period_v"):
         np.testing.assert_allclose(np.asarray(getattr(est, name)), 4.0, rtol=3e-4)
     for name in ("theta_u", "theta_v"):
         np.testing.assert_allclose(np.angle(np.exp(1j * (np.asarray(getattr(est, name))
-                                                         - truth[2][:2]))), 0, atol=5e-5)
+                                                         - truth[2][:4]))), 0, atol=5e-5)
     assert np.all(np.abs(np.asarray(est.non_orthogonality)) < 5e-5)
     assert np.all(np.asarray(est.peak_power) > 0.05)
     assert np.all(np.asarray(est.residual_rms) < 0.05)
@@ -120,14 +120,14 @@ def test_per_direction_figures(ideal):
 
 def test_vmap_equals_single_and_jit(ideal):
     code, imgs, rough, truth = ideal
-    r = Pose(rough.x[:2], rough.y[:2], rough.theta[:2])
-    batch = estimate_phase(imgs[:2], r, np.full(2, 4.0), n_modules=33)
+    r = Pose(rough.x[:4], rough.y[:4], rough.theta[:4])
+    batch = estimate_phase(imgs[:4], r, np.full(4, 4.0), n_modules=33)
     one = estimate_phase(imgs[1], Pose(rough.x[1], rough.y[1], rough.theta[1]), 4.0, n_modules=33)
     np.testing.assert_allclose(float(one.pose.x), float(batch.pose.x[1]), atol=1e-9)
     np.testing.assert_allclose(float(one.pose.theta), float(batch.pose.theta[1]), atol=1e-11)
     looped = jax.vmap(
         lambda im, x, y, t: estimate_phase(im, Pose(x, y, t), 4.0, n_modules=33).pose.x)
-    np.testing.assert_allclose(np.asarray(looped(imgs[:2], r.x, r.y, r.theta)),
+    np.testing.assert_allclose(np.asarray(looped(imgs[:4], r.x, r.y, r.theta)),
                                np.asarray(batch.pose.x), atol=1e-9)
 
 
