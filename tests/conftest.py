@@ -59,6 +59,22 @@ def _no_persistent_cache_in_process(monkeypatch):
                         functools.wraps(real)(lambda path=None: None))
 
 
+WORKER_GROUPS = {
+    # files that compile the same estimator programs (snapshot sizes, batches, designs) run in
+    # one worker, which then compiles each once
+    "test_detect.py": "detection", "test_cli.py": "detection", "test_acceptance.py": "detection",
+    "test_track.py": "tracking", "test_track_cli.py": "tracking",
+}
+"""Test files that share an xdist worker (``--dist loadgroup``); every other file is a group of
+its own, so each file still runs in one worker and shares its compiled functions."""
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        name = item.path.name
+        item.add_marker(pytest.mark.xdist_group(WORKER_GROUPS.get(name, name)))
+
+
 def pytest_unconfigure(config):
     """Remove this run's compilation-cache folder (in the process that made it)."""
     if _OWN_CACHE and not hasattr(config, "workerinput"):
