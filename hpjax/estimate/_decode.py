@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import numpy as np
 
@@ -128,28 +129,44 @@ def _module_noise(levels: np.ndarray, n_modules: int) -> tuple[float, float]:
     """Stds (DN) of one whole-module level of a gap and of a dot, from the code's own modules
     (N×N levels): each gap of odd row and column against the mean of its 4 neighbouring gaps,
     each lattice dot against its 4 nearest dots (robust: MAD; finders and ID row excluded)."""
-    known = np.ones((n_modules, n_modules), bool)
-    for r0, c0 in ((0, 0), (0, n_modules - 8), (n_modules - 8, 0)):
-        known[r0 : r0 + 8, c0 : c0 + 8] = False  # finders and their quiet borders
-    known[:2] = False  # the ID row and its gaps
 
-    def spread(r, c, step):
-        inner = (r >= step) & (r < n_modules - step) & (c >= step) & (c < n_modules - step)
-        r, c = r[inner], c[inner]
-        ok = (known[r, c] & known[r - step, c] & known[r + step, c] & known[r, c - step]
-              & known[r, c + step])
-        r, c = r[ok], c[ok]
-        e = levels[r, c] - (levels[r - step, c] + levels[r + step, c] + levels[r, c - step]
-                            + levels[r, c + step]) / 4
+    def spread(index):
+        centre, neighbours = index
+        e = levels.ravel()[centre] - levels.ravel()[neighbours].sum(axis=0) / 4
         e = e[np.isfinite(e)]
         if len(e) < 8:
             return np.nan
         return float(1.4826 * np.median(np.abs(e - np.median(e))) / np.sqrt(1.25))
 
-    rows, cols = np.indices((n_modules, n_modules))
-    odd = (rows % 2 == 1) & (cols % 2 == 1)
-    even = (rows % 2 == 0) & (cols % 2 == 0)
-    return spread(rows[odd], cols[odd], 1), spread(rows[even], cols[even], 2)
+    gaps, dots = _noise_neighbours(n_modules)
+    return spread(gaps), spread(dots)
+
+
+@functools.lru_cache(maxsize=64)
+def _noise_neighbours(n_modules: int):
+    """For :func:`_module_noise`: flat indices of the gaps of odd row and column and of the
+    lattice dots (even row and column) whose 4 neighbours of the same kind (1 and 2 modules
+    away) are all known modules, and of those neighbours (4, k)."""
+    n = n_modules
+    known = np.ones((n, n), bool)
+    for r0, c0 in ((0, 0), (0, n - 8), (n - 8, 0)):
+        known[r0 : r0 + 8, c0 : c0 + 8] = False  # finders and their quiet borders
+    known[:2] = False  # the ID row and its gaps
+    rows, cols = np.indices((n, n))
+
+    def index(parity, step):
+        sel = (rows % 2 == parity) & (cols % 2 == parity)
+        r, c = rows[sel], cols[sel]
+        inner = (r >= step) & (r < n - step) & (c >= step) & (c < n - step)
+        r, c = r[inner], c[inner]
+        ok = (known[r, c] & known[r - step, c] & known[r + step, c] & known[r, c - step]
+              & known[r, c + step])
+        r, c = r[ok], c[ok]
+        neighbours = np.stack([(r - step) * n + c, (r + step) * n + c, r * n + c - step,
+                               r * n + c + step])
+        return r * n + c, neighbours
+
+    return index(1, 1), index(0, 2)
 
 
 def _edge_neighbours(grid: np.ndarray) -> np.ndarray:
@@ -165,6 +182,33 @@ def _edge_neighbours(grid: np.ndarray) -> np.ndarray:
 
 REFERENCE_ROWS = 9
 """Module rows (from the ID row) whose known modules are the ID bits' references."""
+
+
+def _design(r, c, dot, edge_neighbours):
+    """Rows of the reference model's design matrix: 1, r, c, dot, dot·r, dot·c, n_edge."""
+    one = np.ones(len(r))
+    return np.stack([one, r, c, dot, dot * r, dot * c, edge_neighbours], axis=1).astype(float)
+
+
+@functools.lru_cache(maxsize=64)
+def _reference_design(n_modules: int, bit_cols: tuple[int, ...]):
+    """For :func:`_reference_model`: rows, columns, dot flags and design matrix of the known
+    modules of rows 0…8 (finders, their quiet borders, the ID bits and the modules touching
+    an ID bit left out), read-only."""
+    n = n_modules
+    layout = HPCode(n).modules
+    use = np.zeros((n, n), bool)
+    use[:REFERENCE_ROWS] = True
+    for r0, c0 in ((0, 0), (0, n - 8), (n - 8, 0)):
+        use[r0 : r0 + 8, c0 : c0 + 8] = False  # finders and their quiet borders
+    for c in bit_cols:
+        use[:2, max(c - 1, 0) : c + 2] = False  # the bits and the modules touching them
+    rows, cols = np.nonzero(use)
+    dots = layout[rows, cols].astype(float)
+    x = _design(rows, cols, dots, _edge_neighbours(layout)[rows, cols])
+    for a in (rows, cols, dots, x):
+        a.flags.writeable = False
+    return rows, cols, dots, x
 
 
 def _reference_model(levels: np.ndarray, n_modules: int, bit_cols: np.ndarray):
@@ -184,25 +228,11 @@ def _reference_model(levels: np.ndarray, n_modules: int, bit_cols: np.ndarray):
     dot residuals, and the number of levels used. NaN values (and 0 used) where too few are
     finite.
     """
-    n = n_modules
-    layout = HPCode(n).modules
-    edge = _edge_neighbours(layout)
-    use = np.zeros((n, n), bool)
-    use[:REFERENCE_ROWS] = True
-    for r0, c0 in ((0, 0), (0, n - 8), (n - 8, 0)):
-        use[r0 : r0 + 8, c0 : c0 + 8] = False  # finders and their quiet borders
-    for c in bit_cols:
-        use[:2, max(c - 1, 0) : c + 2] = False  # the bits and the modules touching them
-    use &= np.isfinite(levels)
-    rows, cols = np.nonzero(use)
-    dots = layout[rows, cols].astype(float)
-
-    def design(r, c, dot, ne):
-        one = np.ones(len(r))
-        return np.stack([one, r, c, dot, dot * r, dot * c, ne], axis=1).astype(float)
-
-    x = design(rows, cols, dots, edge[rows, cols])
+    rows, cols, dots, x = _reference_design(n_modules, tuple(int(c) for c in bit_cols))
     v = levels[rows, cols]
+    finite = np.isfinite(v)
+    if not finite.all():
+        rows, cols, dots, x, v = rows[finite], cols[finite], dots[finite], x[finite], v[finite]
     nan = np.full(len(bit_cols), np.nan)
     ok = np.ones(len(v), bool)
     for _ in range(2):  # the second fit without the residuals beyond 3 robust σ
@@ -215,8 +245,8 @@ def _reference_model(levels: np.ndarray, n_modules: int, bit_cols: np.ndarray):
         # small, structured error, which must not reject most levels
         ok &= np.abs(res) <= max(3 * mad, 0.05 * abs(coef[3])) + 1e-12
     zero = np.zeros(len(bit_cols))
-    at_gap = design(zero, bit_cols, zero, zero)
-    at_dot = design(zero, bit_cols, zero + 1, zero)
+    at_gap = _design(zero, bit_cols, zero, zero)
+    at_dot = _design(zero, bit_cols, zero + 1, zero)
     cov = np.linalg.pinv(x[ok].T @ x[ok])
     var_gap = np.einsum("ij,jk,ik->i", at_gap, cov, at_gap)
     var_dot = np.einsum("ij,jk,ik->i", at_dot, cov, at_dot)
