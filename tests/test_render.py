@@ -137,7 +137,7 @@ def test_separable_patch_equals_general_grid():
     patch, dense = DotPatch(13, 5.0), _DensePatch(13, 5.0)
     assert patch.grid_factors() is not None and dense.grid_factors() is None
     (f_sep, j_sep), (f_gen, j_gen) = (_kernel_jacobian(c, 1.0, q0) for c in (patch, dense))
-    assert float(jnp.abs(f_sep(q0) - f_gen(q0)).max()) <= 1e-14
+    assert float(jnp.abs(jax.jit(f_sep)(q0) - jax.jit(f_gen)(q0)).max()) <= 1e-14
     assert float(jnp.abs(j_sep - j_gen).max()) <= 1e-12 * float(jnp.abs(j_gen).max())
 
 
