@@ -16,8 +16,11 @@ from hpjax.render._forward import (
     coverage_at,
     coverage_jacobian,
     erf_and_gauss,
+    fit_coverage,
+    fit_pixels,
     noise_free_image,
     quadrature_order,
+    window_reach,
 )
 
 
@@ -68,3 +71,33 @@ def test_quadrature_order_meets_its_bound():
     fine = image(8)
     assert float(jnp.abs(image(3) - fine).max()) <= 1e-5
     assert float(jnp.abs(image(2) - fine).max()) > 1e-5
+
+
+@pytest.mark.parametrize("code", [hpjax.HPCode(17, 6.0, 1), hpjax.DotPatch(9, 5.0)])
+def test_fit_kernel_is_the_general_path(code):
+    """The refinement's kernel (window placed at a start pose, float32 sums unrolled over edges
+    and nodes) gives the general kernel's coverage and (x, y, θ, s, σ) derivatives at a pose
+    moved from the start (0.6 px, 3 mrad, 0.2 % in scale, σ 1.1 px), within the float32 sums'
+    rounding (5e-7 of a unit contrast, 1e-6 of the largest derivative), also through the
+    computation boundary of computed_once."""
+    yy, xx = np.mgrid[:48, :48]
+    px, py = jnp.asarray(xx.ravel(), float), jnp.asarray(yy.ravel(), float)
+    start, s0 = hpjax.Pose(jnp.asarray(24.3), jnp.asarray(23.6), jnp.asarray(0.4)), 1.01
+    pose = hpjax.Pose(jnp.asarray(24.8), jnp.asarray(23.3), jnp.asarray(0.403))
+    s1, sigma = 1.012, 1.1
+    ref, ref_jac = jax.jit(coverage_jacobian, static_argnums=(0, 6, 7))(code, pose, s1, sigma,
+                                                                        px, py, 3, None)
+    reach = window_reach(code, 1.05 * s0, 1.2, margin_px=1.0)
+
+    @jax.jit
+    def fit(px, py, one):
+        fp = fit_pixels(code, start, jnp.asarray(s0), px, py, reach)
+        return fit_coverage(code, fp, start, jnp.asarray(s0), pose, jnp.asarray(s1),
+                            jnp.asarray(sigma), 3, True, one)
+
+    for one in (None, jnp.asarray(1)):
+        val, cols = fit(px, py, one)
+        assert val.dtype == jnp.float32
+        assert float(jnp.abs(val - ref).max()) < 5e-7
+        jac = jnp.stack(cols, axis=-1)
+        assert float(jnp.abs(jac - ref_jac).max()) < 1e-6 * float(jnp.abs(ref_jac).max())
