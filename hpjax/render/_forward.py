@@ -15,6 +15,10 @@ within the PSF's reach (beyond, erf = ∓1 to within 1e-10). The derivatives are
 (custom JVPs). The pixel aperture (a 1 px box) is integrated by Gauss–Legendre quadrature of
 the smooth blurred field.
 
+The refinement evaluates its model through :func:`fit_pixels` and :func:`fit_coverage`: the
+same sums in float32, each pixel's module window placed once at the fit's start, written as
+vectorised loops over pixel arrays (tested equal to the general kernel to float32 rounding).
+
 In float64 the erf is evaluated as 1 − exp(−z²)·erfcx(|z|) with erfcx a Chebyshev series in
 t = (|z| − 2)/(|z| + 2) (:func:`erf_and_gauss`): branch-free, so it vectorises (≈ 5× faster
 than XLA's float64 erf on a CPU), within 1e-15 of the exact erf, and it shares exp(−z²) with the
@@ -422,16 +426,22 @@ def fit_pixels(code: HPCode, pose, pixel_size, px, py, reach: float, modules=Non
     col0 = jnp.clip(jnp.ceil(a0 - reach).astype(jnp.int32), -m, n)
     row0 = jnp.clip(jnp.ceil(b0 - reach).astype(jnp.int32), -m, n)
     grid = jnp.pad(jnp.asarray(code.modules if modules is None else modules, f32), pad)
-    span = jnp.arange(m + 1)
-    block = grid[(row0 + pad - 1)[None, None, :] + span[:, None, None],
-                 (col0 + pad - 1)[None, None, :] + span[None, :, None]]  # (m+1, m+1, P)
-    dc = block[:, :-1] - block[:, 1:]  # column-edge weights of each window row (m+1, m, P)
-    cc = 0.5 * (block[:, 0] + block[:, -1])  # and its constant (m+1, P)
+    # the weights of every window position (row0, col0 in −m … N), then one row per pixel
+    side = n + m + 1
+    block = jnp.stack([jnp.stack([grid[i:i + side, j:j + side] for j in range(m + 1)])
+                       for i in range(m + 1)])  # (m+1, m+1, side, side): cell (i, j) of each
+    dc = block[:, :-1] - block[:, 1:]  # column-edge weights of each window row (m+1, m, …)
+    cc = 0.5 * (block[:, 0] + block[:, -1])  # and its constant (m+1, …)
+    w, v = 0.25 * (dc[:-1] - dc[1:]), 0.5 * (cc[:-1] - cc[1:])
+    u, k = 0.25 * (dc[0] + dc[m]), 0.5 * (cc[0] + cc[m])
+    table = jnp.concatenate([w.reshape(m * m, -1), v.reshape(m, -1), u.reshape(m, -1),
+                             k.reshape(1, -1)]).T  # (positions, m² + 2m + 1)
+    rows = jnp.take(table, (row0 + m) * side + (col0 + m), axis=0).T  # (m² + 2m + 1, P)
     return FitPixels(dxp=dx.astype(f32), dyp=dy.astype(f32),
                      fa=(col0.astype(dtype) - a0).astype(f32),
                      fb=(row0.astype(dtype) - b0).astype(f32),
-                     w=0.25 * (dc[:-1] - dc[1:]), v=0.5 * (cc[:-1] - cc[1:]),
-                     u=0.25 * (dc[0] + dc[m]), k=0.5 * (cc[0] + cc[m]))
+                     w=rows[:m * m].reshape(m, m, -1), v=rows[m * m:m * m + m],
+                     u=rows[m * m + m:m * m + 2 * m], k=rows[-1])
 
 
 def computed_once(fn, args, one):
@@ -461,10 +471,11 @@ def fit_coverage(code: HPCode, fp: FitPixels, pose0, pixel_size0, pose, pixel_si
     The same sums as :func:`_grid_nodes` (a window of m edges per axis, ``order``² Gauss–Legendre
     nodes per pixel, the erf in float32), written for a CPU: the window is the one placed at the
     start (its margin covers the move), the node coordinates are the start's plus the change of
-    the pose (small, so float32 keeps the pose's resolution), and the sums over edges and nodes
-    are unrolled into elementwise operations on pixel arrays (one vectorised loop; the batched
-    small contractions of the general kernel are several times slower). ``one``: a traced 1
-    (see :func:`computed_once`); given, the kernel's sums are computed once whatever uses them.
+    the pose (small, so float32 keeps the pose's resolution), and the sums over the edges are
+    unrolled into elementwise operations on pixel arrays, one pass over the nodes per sum (the
+    value, and five for the derivatives; vectorised loops: the batched small contractions of
+    the general kernel are several times slower). ``one``: a traced 1 (see
+    :func:`computed_once`); given, each sum is computed once whatever uses it.
     """
     f32 = jnp.float32
     m = fp.w.shape[0]
@@ -487,42 +498,51 @@ def fit_coverage(code: HPCode, fp: FitPixels, pose0, pixel_size0, pose, pixel_si
     nodes = [(float(tx), float(ty), float(wx * wy)) for tx, wx in zip(t, wt, strict=True)
              for ty, wy in zip(t, wt, strict=True)]
 
-    def node_sum(kind, fa, fb, inv):
-        """One of the kernel's sums over the nodes (P,): "value"; or, of the node's ∂/∂a, ∂/∂b
-        and σ·∂/∂σ (up to constant factors), "pa", "pb", "ps", and the moments "mt" (θ) and
-        "ms" (scale) of ∂/∂a, ∂/∂b over the nodes' offsets within the pixel."""
+    def node_term(kind, fa, fb, inv, tx, ty):
+        """One node's term of a sum (P,) (see ``node_sum``), the node at (tx, ty) px from the
+        pixel centre."""
         w = [[fp.w[i, j] for j in range(m)] for i in range(m)]
         need_a = kind != "pa"  # erf of the column edges (for the row sums)
         need_b = kind != "pb"
-        total = 0.0
-        for tx, ty, wq in nodes:
-            da = (cf * tx + sf * ty) * kf  # the node's offset from the pixel centre (modules)
-            db = (cf * ty - sf * tx) * kf
-            za = [(fa + (j - da)) * inv for j in range(m)]
-            zb = [(fb + (i - db)) * inv for i in range(m)]
-            if need_a:
-                ea = [jax.scipy.special.erf(z) for z in za]
-                rows = [sum(w[i][j] * ea[j] for j in range(m)) + fp.v[i] for i in range(m)]
-            if need_b:
-                eb = [jax.scipy.special.erf(z) for z in zb]
-            if kind == "value":
-                total = total + wq * (sum(rows[i] * eb[i] for i in range(m))
-                                      + sum(fp.u[j] * ea[j] for j in range(m)) + fp.k)
-                continue
-            if need_b:
-                cols = [sum(w[i][j] * eb[i] for i in range(m)) + fp.u[j] for j in range(m)]
-                ga = [jnp.exp(-z * z) for z in za]
-            if need_a:
-                gb = [jnp.exp(-z * z) for z in zb]
-            if kind == "ps":
-                term = (sum(cols[j] * za[j] * ga[j] for j in range(m))
-                        + sum(rows[i] * zb[i] * gb[i] for i in range(m)))
-            else:
-                pa = sum(cols[j] * ga[j] for j in range(m)) if need_b else 0.0
-                pb = sum(rows[i] * gb[i] for i in range(m)) if need_a else 0.0
-                term = {"pa": pa, "pb": pb, "mt": db * pa - da * pb, "ms": da * pa + db * pb}[kind]
-            total = total + wq * term
-        return total
+        da = (cf * tx + sf * ty) * kf  # the node's offset from the pixel centre (modules)
+        db = (cf * ty - sf * tx) * kf
+        za = [(fa + (j - da)) * inv for j in range(m)]
+        zb = [(fb + (i - db)) * inv for i in range(m)]
+        if need_a:
+            ea = [jax.scipy.special.erf(z) for z in za]
+            rows = [sum(w[i][j] * ea[j] for j in range(m)) + fp.v[i] for i in range(m)]
+        if need_b:
+            eb = [jax.scipy.special.erf(z) for z in zb]
+        if kind == "value":
+            return (sum(rows[i] * eb[i] for i in range(m))
+                    + sum(fp.u[j] * ea[j] for j in range(m)) + fp.k)
+        if need_b:
+            cols = [sum(w[i][j] * eb[i] for i in range(m)) + fp.u[j] for j in range(m)]
+            ga = [jnp.exp(-z * z) for z in za]
+        if need_a:
+            gb = [jnp.exp(-z * z) for z in zb]
+        if kind == "ps":
+            return (sum(cols[j] * za[j] * ga[j] for j in range(m))
+                    + sum(rows[i] * zb[i] * gb[i] for i in range(m)))
+        pa = sum(cols[j] * ga[j] for j in range(m)) if need_b else 0.0
+        pb = sum(rows[i] * gb[i] for i in range(m)) if need_a else 0.0
+        return {"pa": pa, "pb": pb, "mt": db * pa - da * pb, "ms": da * pa + db * pb}[kind]
+
+    def node_sum(kind, fa, fb, inv):
+        """One of the kernel's sums over the nodes (P,): "value"; or, of the node's ∂/∂a, ∂/∂b
+        and σ·∂/∂σ (up to constant factors), "pa", "pb", "ps", and the moments "mt" (θ) and
+        "ms" (scale) of ∂/∂a, ∂/∂b over the nodes' offsets within the pixel. A loop over the
+        nodes, ``order`` of them per iteration (each iteration one vectorised loop over the
+        pixels; unrolling all nodes compiles several times longer for ≈ 15 % less time)."""
+        if len(nodes) == 1:
+            return node_term(kind, fa, fb, inv, *nodes[0][:2])
+        table = jnp.asarray(nodes, f32)
+
+        def add(q, total):
+            tx, ty, wq = table[q]
+            return total + wq * node_term(kind, fa, fb, inv, tx, ty)
+
+        return jax.lax.fori_loop(0, len(nodes), add, jnp.zeros_like(fa), unroll=order)
 
     def one_sum(kind):
         args = (fa, fb, inv)
