@@ -261,7 +261,8 @@ def test_refine_batch_noisy_std_is_the_crlb():
         return r.pose.as_array(), r.status
 
     pose, status = jax.jit(jax.vmap(one))(imgs, start.x, start.y, start.theta)
-    np.testing.assert_allclose(pose, res.pose.as_array(), rtol=0, atol=1e-9)
+    # the same fit, compiled in another context: the float32 model's rounding (≈ 1e-6 σ) apart
+    np.testing.assert_allclose(pose, res.pose.as_array(), rtol=0, atol=1e-7)
     assert np.asarray(status).tolist() == [0, 0]
 
 
@@ -336,3 +337,32 @@ def test_estimate_noise_gives_the_camera_for_refine():
     assert out.quality["refine_chi2"] == pytest.approx(1.0, abs=0.15)
     with pytest.raises(TypeError, match="Marker"):
         hpjax.estimate_noise(img, [TRUE])
+
+
+def test_selected_pixels_keep_the_information():
+    """Modules of 8 px: the fit uses the pixels near the module edges and one in 16 of the rest
+    (about half of the modelled pixels; a third for the 16 px modules of bench/refine.py), and
+    keeps ≥ 98 % of the whole image's Fisher
+    information on x, y, θ and the pixel size ((bound / standard error)², the bound of
+    hpjax.crlb with the levels and σ unknown)."""
+    from hpjax.estimate._refine_core import fit_count, near_count
+
+    code = hpjax.HPCode(17, 16.0, 1)
+    cam = hpjax.Camera((224, 224), pixel_size=1.0, psf_sigma=1.0, background=100.0,
+                       contrast=200.0, read_noise=10.0)
+    truth = hpjax.Pose(112.3, 111.6, 0.3)
+    img = hpjax.render_image(code, truth, cam, key=jax.random.key(5))
+    mk = _marker(truth, id=1, period=16.0)
+    n_near = near_count(code.size, 1.001 / 1.05, 1.2, (208, 208))  # as refine sizes them
+    assert 0 < fit_count(code, 1.001 / 1.05, 1.2, n_near) < 0.6 * n_near
+    (out,) = refine(img, [mk], cam)
+    q = out.quality
+    assert q["refine_status"] == "converged"
+    at = dataclasses.replace(cam, pixel_size=out.pixel_size, background=q["background"],
+                             contrast=q["contrast"], psf_sigma=q["psf_sigma"])
+    bound = np.asarray(hpjax.crlb(code, out.pose, at,
+                                  nuisance=("background", "contrast", "psf_sigma")).std[:4])
+    std = np.array([q[f"refine_std_{k}"] for k in ("x", "y", "theta", "pixel_size")])
+    assert np.all((bound / std) ** 2 >= 0.98), (bound / std) ** 2
+    ex, ey, eth, _ = _errors(out, truth)
+    assert max(abs(ex) / std[0], abs(ey) / std[1], abs(eth) / std[2]) < 5

@@ -1,9 +1,12 @@
 """``refine``: maximum-likelihood refinement of measured markers against the renderer.
 
 Each marker's pose (x, y, θ) and pixel size are fitted, with the background, contrast and PSF σ
-as nuisance parameters, by Levenberg–Marquardt (one closed-form Jacobian per step, the model's
-erf sums in float32) on a square crop of the image around
-the marker, against the forward model of :mod:`hpjax.render._forward` — the model
+as nuisance parameters, by Levenberg–Marquardt with a kept Jacobian (a cheap one at the start,
+an exact closed-form one at the end, model evaluations between; the model's erf sums in
+float32; :func:`hpjax.estimate._refine_core.gauss_newton`) on a square crop of the image around
+the marker — for modules of 8 px and more, on the crop's pixels near the module edges and a
+sample of the rest (≥ 98 % of the Fisher information) — against the forward model of
+:mod:`hpjax.render._forward` — the model
 :func:`hpjax.render_image` draws and :func:`hpjax.crlb` bounds (the compiled fit:
 :mod:`hpjax.estimate._refine_core`). For Gaussian noise this is the maximum-likelihood estimate,
 which reaches the Cramér–Rao bound of :func:`hpjax.crlb` (Kay, *Fundamentals of Statistical
@@ -33,7 +36,9 @@ from ..render._forward import chunk_size, quadrature_order, window_reach
 from ..render._validate import check_int, check_number, concrete
 from ._marker import STATUS_OK, Marker
 from ._refine_core import (
+    FIT_TAIL_SIGMAS,
     KEPT,
+    MAX_MOVE,
     REFINE_STATUS,
     SIGMA_HEADROOM,
     Config,
@@ -41,8 +46,10 @@ from ._refine_core import (
     RefineStatus,
     corners,
     fit_batch,
+    fit_count,
     fit_images,
     near_count,
+    near_margin,
 )
 from ._saturation import full_scale_level
 
@@ -179,20 +186,31 @@ def refine_batch(
                       "sums the whole module grid at every pixel (slow, memory-hungry); build "
                       "the Camera outside jit or pass pixel_size_hint= and psf_sigma_hint=",
                       stacklevel=2)
-        reach, n_near = None, rows * cols
+        reach, n_near, margin, n_fit = None, rows * cols, 0.0, 0
     else:
         sigma_cap = SIGMA_HEADROOM * sigma0 if fit_psf else sigma0
-        reach = window_reach(code, 1.05 * s_hi, sigma_cap)
+        reach = fit_reach(code, 1.05 * s_hi, sigma_cap)
         n_near = near_count(code.size, s_lo / 1.05, sigma_cap, (rows, cols))
+        margin = near_margin(sigma_cap)
+        n_fit = 0 if reach is None else fit_count(code, s_lo / 1.05, sigma_cap, n_near)
     n_par = 7 if fit_psf else 6
     order = _model_order(camera, sigma0, fit_psf)
     cfg = Config(n_modules=code.n_modules, period=code.period, crop=(rows, cols), reach=reach,
                  chunk=chunk_size(n_near, order, (code,), (reach,), n_par + 1, batch),
                  quadrature=order, fit_psf=bool(fit_psf),
-                 max_steps=int(max_steps), rtol=rtol, atol=atol, n_near=n_near, std=bool(std),
+                 max_steps=int(max_steps), rtol=rtol, atol=atol, n_near=n_near,
+                 near_margin=margin, n_fit=n_fit, std=bool(std),
                  full_scale=camera.full_scale)
     res = fit_images(images, poses0, s0, masks, camera, code, cfg)
     return jax.tree.map(lambda a: a[0], res) if single else res
+
+
+def fit_reach(code: HPCode, pixel_size: float, sigma_cap: float) -> float | None:
+    """The module reach of the fit's window (:func:`hpjax.render._forward.fit_pixels`): the PSF
+    to ``FIT_TAIL_SIGMAS`` of the largest σ fitted, plus the largest move of an accepted fit
+    (``MAX_MOVE``: the window is placed once, at the start)."""
+    return window_reach(code, pixel_size, sigma_cap, margin_px=MAX_MOVE,
+                        tail_sigmas=FIT_TAIL_SIGMAS)
 
 
 def _model_order(camera: Camera, sigma0: float | None, fit_psf: bool) -> int:
@@ -284,13 +302,15 @@ def refine(
         ``quadrature`` bounds the model's pixel-integration order (the smallest order within
         1e-5 of the contrast at the PSF σ is used); ``full_well`` clips the model.
     fit_psf : fit the PSF σ (else it stays at ``camera.psf_sigma``).
-    max_steps : LM step limit.
-    rtol, atol : the fit stops when a step changes every scaled parameter (px-like) by less
-        than atol + rtol·|value|; both floored at 10·√ε of the image dtype (1.5e-7 in float64,
-        3.5e-3 in float32). With the default 1e-5 a fit from a phase estimate (0.05 px off)
-        takes 3 steps on a noise-free image and 4 on a noisy one (bench/refine.py), the last
-        step below 1e-5 px: Gauss–Newton converges quadratically near the fit, so the pose is
-        then fixed far below that.
+    max_steps : the limit of the fit's steps (model evaluations).
+    rtol, atol : the fit stops when the Gauss–Newton step of an exact Jacobian changes every
+        scaled parameter (px-like) by less than atol + rtol·|value| or half its standard error
+        (that last step is taken: its error is second order), the steps between exact
+        Jacobians when they are below atol + rtol·|value| or 0.1 standard errors; both floored
+        at 10·√ε of the image dtype (1.5e-7 in float64, 3.5e-3 in float32). With the default
+        1e-5 a fit from a phase estimate (0.05 px off) takes 4 model evaluations on a
+        noise-free image and 2–3 on a noisy one (bench/refine.py), with one cheap and one exact
+        Jacobian.
     throw : raise ``RuntimeError`` (host side, after the whole batch ran) when a fit ended
         with "max-steps", "non-finite", "failed" or "moved-too-far".
     codes : the layout of each marker (one per marker, None for "from the marker"), or one
@@ -314,8 +334,9 @@ def refine(
       ``camera.full_scale``, or 2**b − 1 of an integer image); "border" (the code is
       not fully inside the image) and "overlap" (another marker covers half of it): not
       fitted, pose unchanged;
-    - ``refine_steps``, ``refine_chi2`` (reduced χ²; the residual variance in DN² when the
-      camera has no noise), ``refine_moved`` (px, largest corner displacement);
+    - ``refine_steps`` (model evaluations), ``refine_chi2`` (reduced χ²; the residual variance
+      in DN² when the camera has no noise), ``refine_moved`` (px, largest corner
+      displacement);
     - ``background``, ``contrast`` (DN), ``psf_sigma`` (px): the fitted nuisance parameters;
     - ``refine_std_x``, ``refine_std_y`` (px), ``refine_std_theta`` (rad),
       ``refine_std_pixel_size``: Gauss–Newton standard errors (NaN when the start is kept);
@@ -363,8 +384,8 @@ def refine(
 
 def _group_window(img_shape, markers, code: HPCode, idx, sigma_cap):
     """Crop size (px) of a group (the largest code's diagonal + a PSF margin, a multiple of
-    16: any angle, and pixel sizes within a few %, share one compilation), the module reach and
-    the number of modelled pixels."""
+    16: any angle, and pixel sizes within a few %, share one compilation), the module reach,
+    the number of modelled pixels and the smallest pixel size they are sized for."""
     rows, cols = img_shape
     margin = math.ceil(3 * sigma_cap + 1.5)  # px around the code's bounding box
     width = max(code.size / float(markers[i].pixel_size) for i in idx) * math.sqrt(2)
@@ -372,8 +393,8 @@ def _group_window(img_shape, markers, code: HPCode, idx, sigma_cap):
     crop = (min(size, rows), min(size, cols))
     s_max = 1.05 * max(float(markers[i].pixel_size) for i in idx)
     s_min = min(float(markers[i].pixel_size) for i in idx) / 1.05
-    return crop, window_reach(code, s_max, sigma_cap), near_count(code.size, s_min, sigma_cap,
-                                                                  crop)
+    n_near = near_count(code.size, s_min, sigma_cap, crop)
+    return crop, fit_reach(code, s_max, sigma_cap), n_near, s_min
 
 
 def _place(img_shape, crop, mk: Marker, code: HPCode, fp_margin):
@@ -411,7 +432,7 @@ def _refine_group(img, markers, layouts, idx, camera, codes, out, opts) -> list[
     sigma0 = float(np.asarray(camera.psf_sigma))
     sigma_cap = SIGMA_HEADROOM * sigma0 if opts["fit_psf"] else sigma0
     fp_margin = 3 * sigma0 + 1  # px: blurred code edge
-    crop, reach, n_near = _group_window(img.shape, markers, code, idx, sigma_cap)
+    crop, reach, n_near, s_min = _group_window(img.shape, markers, code, idx, sigma_cap)
     fit, offsets, masks = [], [], []
     for i in idx:
         offset = _place(img.shape, crop, markers[i], code, fp_margin)
@@ -430,7 +451,9 @@ def _refine_group(img, markers, layouts, idx, camera, codes, out, opts) -> list[
     order = _model_order(camera, sigma0, opts["fit_psf"])
     cfg = Config(n_modules=code.n_modules, period=code.period, crop=crop, reach=reach,
                  chunk=chunk_size(n_near, order, (code,), (reach,), n_par + 1, len(pad)),
-                 quadrature=order, n_near=n_near, **opts)
+                 quadrature=order, n_near=n_near, near_margin=near_margin(sigma_cap),
+                 n_fit=0 if reach is None else max(
+                     fit_count(layouts[i], s_min, sigma_cap, n_near) for i in fit), **opts)
     mks = [markers[fit[j]] for j in pad]
     dtype = img.dtype
     poses0 = jnp.asarray([[float(np.asarray(v)) for v in (m.pose.x, m.pose.y, m.pose.theta)]

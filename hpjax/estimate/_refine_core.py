@@ -21,7 +21,14 @@ from .._pose import Pose, wrap_angle
 from .._status import status_names
 from ..layout import HPCode
 from ..render._camera import Camera
-from ..render._forward import TAIL_SIGMAS, coverage_at, pixel_variance, signal_levels
+from ..render._forward import (
+    TAIL_SIGMAS,
+    coverage_at,
+    fit_coverage,
+    fit_pixels,
+    pixel_variance,
+    signal_levels,
+)
 from ._saturation import SATURATED_FRACTION, plateau
 
 
@@ -103,6 +110,8 @@ class Config(eqx.Module):
     rtol: float = eqx.field(static=True)
     atol: float = eqx.field(static=True)
     n_near: int = eqx.field(static=True)
+    near_margin: float = eqx.field(static=True)
+    n_fit: int = eqx.field(static=True, default=0)
     std: bool = eqx.field(static=True, default=True)
     full_scale: float | None = eqx.field(static=True, default=None)
 
@@ -145,24 +154,102 @@ def near_count(size: float, pixel_size_min: float, sigma: float, shape) -> int:
     a multiple of 1024: it is a compile-time size, and refining a stream of images, whose
     pixel sizes all differ a little, must not compile anew for each (one compilation per image
     crashed XLA after ≈ 100 in the 200-image acceptance sweep)."""
-    side = size / pixel_size_min + 2 * (TAIL_SIGMAS * sigma + 0.75 + MAX_MOVE)
-    return int(min(shape[0] * shape[1], 1024 * math.ceil((side + 2) ** 2 / 1024)))
+    side = size / pixel_size_min + 2 * near_margin(sigma)
+    count = 1024 * math.ceil((side + 2) ** 2 / 1024)
+    # most of the crop: all of it (the selection would cost more than the pixels it leaves)
+    return int(shape[0] * shape[1] if count >= 0.8 * shape[0] * shape[1] else count)
+
+
+def near_margin(sigma: float) -> float:
+    """px around the code's N·λ/2 square beyond which the model is the background: the PSF's
+    6.5σ, the pixel aperture (0.75 px) and the largest move (``MAX_MOVE``)."""
+    return TAIL_SIGMAS * sigma + 0.75 + MAX_MOVE
 
 
 def _near_pixels(x0, y0, th0, s0, cfg: Config, dtype):
-    """The ``cfg.n_near`` crop pixels nearest the code (Chebyshev distance in the code frame):
-    their flat indices and centres (px), and a 0/1 weight of the other (far) pixels."""
+    """The crop pixels within ``cfg.near_margin`` px of the code's square (Chebyshev distance
+    in the code frame), at most ``cfg.n_near`` (:func:`near_count` bounds their number): their
+    flat indices (the unused entries out of range, for scatters that drop them) and the same
+    clamped into the crop (for gathers), a 0/1 weight of the used entries, their centres (px),
+    and a 0/1 weight of the other (far) pixels. A threshold and a cumulative sum
+    (``nonzero``), not a sort of the crop."""
     rows, cols = cfg.crop
     idx = jnp.arange(rows * cols)
     if cfg.n_near < rows * cols:
         u, v = Pose(x0, y0, th0).to_code((idx % cols).astype(dtype),
                                          (idx // cols).astype(dtype), s0)
-        _, near = jax.lax.top_k(-jnp.maximum(jnp.abs(u), jnp.abs(v)), cfg.n_near)
+        half = cfg.n_modules * cfg.period / 4 + cfg.near_margin * s0  # physical units
+        inside = jnp.maximum(jnp.abs(u), jnp.abs(v)) <= half
+        near = jnp.nonzero(inside, size=cfg.n_near, fill_value=rows * cols)[0]
     else:
         near = idx
-    px, py = (near % cols).astype(dtype), (near // cols).astype(dtype)
-    far = jnp.ones(rows * cols, dtype).at[near].set(0.0)
-    return near, px, py, far
+    used = (near < rows * cols).astype(dtype)
+    at = jnp.minimum(near, rows * cols - 1)
+    px, py = (at % cols).astype(dtype), (at // cols).astype(dtype)
+    far = jnp.ones(rows * cols, dtype).at[near].set(0.0, mode="drop")
+    return near, at, used, px, py, far
+
+
+FLAT_STRIDE = 16
+"""Of the modelled pixels away from the module edges, one in this many (by crop index) is kept
+in a fit on selected pixels (:func:`fit_count`): they inform the levels."""
+
+BAND_SIGMAS = 1.5
+"""Half-width (in σ of the PSF and pixel aperture together) of the band around the module
+edges whose pixels a fit on selected pixels keeps: the pose's information density falls as
+exp(−d²/σ²) with the distance d from an edge, 99.96 % of it lies within ±2.5σ."""
+
+SELECT_MODULE_PX = 8.0
+"""Pixels are selected only for modules of at least this many px: smaller modules leave few
+pixels away from an edge (at 4 px modules and σ = 1 px, none)."""
+
+
+def active_edges(code: HPCode) -> int:
+    """Unit module edges of the layout between a dot and an empty cell (its outline included);
+    for an :class:`HPCode` the most of any ID (ID 0: no border dot removed)."""
+    grids = [np.asarray(code.modules, int)]
+    if type(code) is HPCode:
+        grids.append(np.asarray(HPCode(code.n_modules, code.period, 0).modules, int))
+    count = 0
+    for g in grids:
+        g = np.pad(g, 1)
+        count = max(count, int(np.abs(np.diff(g, axis=0)).sum() + np.abs(np.diff(g, axis=1)).sum()))
+    return count
+
+
+def fit_count(code: HPCode, pixel_size_min: float, sigma: float, n_near: int) -> int:
+    """The static number of pixels a fit keeps of its ``n_near`` modelled ones (0: all): for
+    modules of at least ``SELECT_MODULE_PX`` px at ``pixel_size_min``, the pixels of the
+    ``BAND_SIGMAS`` band around the active module edges (their length × the band's width,
+    + 25 % for corners and the pixel grid) and one in ``FLAT_STRIDE`` of the rest, rounded up
+    to 1024 (one compilation for nearby pixel sizes); 0 when that would keep most of them."""
+    module_px = code.module_size / pixel_size_min
+    if module_px < SELECT_MODULE_PX:
+        return 0
+    half_width = BAND_SIGMAS * math.sqrt(sigma * sigma + 1 / 12)
+    band = 1.25 * active_edges(code) * module_px * 2 * half_width
+    count = 1024 * math.ceil((band + n_near / FLAT_STRIDE) / 1024)
+    return 0 if count > 0.6 * n_near else count
+
+
+def _select(cov0, used, at, cfg: Config, dtype):
+    """Indices (into the modelled pixels) of the ``cfg.n_fit`` pixels a fit keeps, and a 0/1
+    weight of the used entries: one in ``FLAT_STRIDE`` of all (by crop index), then the
+    others by how close their start coverage is to ½ (cov·(1 − cov): the module edges first,
+    the flat levels last), down to a threshold found by bisection on the count."""
+    score = jnp.where(used > 0, cov0 * (1 - cov0), -1.0)
+    score = jnp.where((used > 0) & (at % FLAT_STRIDE == 0), 1.0, score)
+
+    def halve(_, bounds):
+        lo, hi = bounds  # count(score ≥ hi) ≤ n_fit throughout
+        mid = 0.5 * (lo + hi)
+        fits = jnp.sum(score >= mid) <= cfg.n_fit
+        return jnp.where(fits, lo, mid), jnp.where(fits, mid, hi)
+
+    _, threshold = jax.lax.fori_loop(0, 24, halve, (jnp.asarray(0.0, dtype),
+                                                   jnp.asarray(1.0, dtype)))
+    keep = jnp.nonzero(score >= threshold, size=cfg.n_fit, fill_value=cov0.shape[0])[0]
+    return jnp.minimum(keep, cov0.shape[0] - 1), (keep < cov0.shape[0]).astype(dtype)
 
 
 def _linear_levels(crop, mask, cov0, camera: Camera, dtype):
@@ -193,14 +280,13 @@ def _noise_weights(mu0, mask, camera: Camera):
     return mask / jnp.sqrt(var), noiseless
 
 
-def _uncertainty(r, jac, dof, noiseless, cfg: Config):
-    """Reduced χ² and the Gauss–Newton standard errors of the scaled parameters from the
-    residuals ``r`` and Jacobian ``jac`` at the fit (× √χ²_red when the noise is unknown; NaN
+def _uncertainty(cost, fisher, dof, noiseless, cfg: Config):
+    """Reduced χ² and the Gauss–Newton standard errors of the scaled parameters from the cost
+    Σ r² and the Fisher information JᵀJ at the fit (× √χ²_red when the noise is unknown; NaN
     without ``cfg.std``)."""
-    chi2 = jnp.sum(r * r) / dof
+    chi2 = cost / dof
     if not cfg.std:
-        return chi2, jnp.full(cfg.n_par, jnp.nan, r.dtype)
-    fisher = jac.T @ jac
+        return chi2, jnp.full(cfg.n_par, jnp.nan, fisher.dtype)
     d = jnp.sqrt(jnp.diagonal(fisher))
     cov = jnp.linalg.inv(fisher / (d[:, None] * d[None, :])) / (d[:, None] * d[None, :])
     cov = cov * jnp.where(noiseless, chi2, 1.0)
@@ -208,55 +294,122 @@ def _uncertainty(r, jac, dof, noiseless, cfg: Config):
 
 
 SOLVED, MAX_STEPS, FAILED = 0, 1, 2
-"""Outcomes of :func:`levenberg_marquardt`."""
+"""Outcomes of :func:`gauss_newton`."""
+
+FIT_TAIL_SIGMAS = 5.5
+"""The fit's model truncates the PSF beyond this many σ of the largest σ it serves (1.2× the
+start): erfc(5.5/√2) = 4e-8 of the contrast at most, below the float32 erf sums' own error
+(≈ 2e-7); the renderer truncates at ``TAIL_SIGMAS`` = 6.5."""
+
+FROZEN_SD = 0.1
+"""The steps with a kept Jacobian stop once every parameter's step is below this fraction of
+its standard error (or below the tolerances ``atol + rtol·|p|``, whichever is larger): smaller
+steps change the cost by less than the float32 model's rounding in it."""
+
+POLISH_SD = 0.5
+"""The fit ends with one Gauss–Newton step from a fresh, exact Jacobian when that step is below
+this fraction of every standard error (or below the tolerances): its error is then second
+order in the step (measured: 0.002 standard errors left after a step of 0.3)."""
+
+MAX_REFRESH = 6
+"""Exact Jacobians one fit may take (each ends a run of frozen-Jacobian steps)."""
 
 
-def levenberg_marquardt(linearise, n_par: int, dtype, cfg: Config):
-    """Minimise Σ r(p)² from p = 0 by Levenberg–Marquardt with Marquardt's scaling (Madsen,
-    Nielsen & Tingleff, *Methods for non-linear least squares problems*, 2004, §3.2);
-    ``linearise(p)`` gives r(p) and its Jacobian (R, n_par).
+def gauss_newton(system, evaluate, predict, n_par: int, dtype, noiseless, cfg: Config):
+    """Minimise Σ r(p)² from p = 0: Levenberg–Marquardt (Marquardt's scaling; Madsen, Nielsen &
+    Tingleff, *Methods for non-linear least squares problems*, 2004, §3.2) with a Jacobian that
+    is kept between steps, each ended by one exact Gauss–Newton step.
 
-    Every trial point is linearised once (the model's closed-form Jacobian,
-    :func:`hpjax.render._forward.coverage_jacobian`), so an accepted trial brings its Jacobian
-    for the next step and the last one serves the standard errors: a fit costs one Jacobian
-    per step, no separate model evaluation. The fit stops when a step changes every scaled
-    parameter by less than atol + rtol·|p| (``cfg``) — the step it would take next is then
-    (Gauss–Newton being quadratically convergent near a good fit) far below that. Returns p,
-    its residuals and Jacobian, the steps taken and :data:`SOLVED`, :data:`MAX_STEPS` or
-    :data:`FAILED` (the damping ran away: no step lowered the cost).
+    ``system(p, exact)`` gives the cost at p, the gradient Jᵀr, JᵀJ and ``jac`` (what
+    ``evaluate`` and ``predict`` need of the Jacobian and the residuals there), from a cheap
+    Jacobian (one node per pixel; only at the start) or the exact one; ``evaluate(p, jac)`` the
+    cost and gradient at p with the kept Jacobian ``jac``: one model evaluation (several times
+    cheaper than a Jacobian); ``predict(step, jac)`` the cost after ``step`` from the point of
+    ``jac`` in the linearised model.
+
+    A run of steps with the kept Jacobian converges linearly (to a point a little off the
+    optimum, as the Jacobian is not the one there) and ends when a step is below ``FROZEN_SD``
+    of the standard errors or the tolerances. The exact Jacobian at that point then gives the
+    Gauss–Newton step to the optimum; when it is below ``POLISH_SD`` of the standard errors (or
+    the tolerances) it is taken and the fit ends (its error is second order in it), else a new
+    run starts with the exact Jacobian kept. A fit from a phase estimate takes one cheap and
+    one exact Jacobian and 2–4 model evaluations. Returns p, the cost, JᵀJ at the last exact
+    Jacobian (the standard errors), the steps (model evaluations) and :data:`SOLVED`,
+    :data:`MAX_STEPS` or :data:`FAILED` (the damping ran away: no step lowered the cost).
     """
-    def cost_of(r):
-        c = jnp.sum(r * r)
+    tiny = jnp.finfo(dtype).tiny
+
+    def solve(h, g, lam):
+        diag = jnp.maximum(jnp.diagonal(h), tiny)
+        return jnp.linalg.solve(h + lam * jnp.diag(diag), -g)
+
+    def std_of(h):
+        d = jnp.sqrt(jnp.maximum(jnp.diagonal(h), tiny))
+        cov = jnp.linalg.inv(h / (d[:, None] * d[None, :])) / (d[:, None] * d[None, :])
+        sd = jnp.sqrt(jnp.abs(jnp.diagonal(cov)))
+        return jnp.where(noiseless | ~jnp.isfinite(sd), 0.0, sd)
+
+    def tol(q, sd, frac):
+        return jnp.maximum(cfg.atol + cfg.rtol * jnp.abs(q), frac * sd)
+
+    def finite_cost(c):
         return jnp.where(jnp.isfinite(c), c, jnp.inf)
 
     p0 = jnp.zeros(n_par, dtype)
-    r0, j0 = linearise(p0)
-    init = (p0, r0, j0, cost_of(r0), jnp.asarray(1e-3, dtype), jnp.asarray(0, jnp.int32),
-            jnp.asarray(False), jnp.asarray(False))
+    cost0, g0, h0, jac0 = system(p0, exact=False)
+    lam0 = jnp.asarray(1e-3, dtype)
+    sd0 = std_of(h0)
+    step0 = solve(h0, g0, lam0)
+
+    def inner(state):
+        """Steps with the kept Jacobian until one is small (then taken untested)."""
+        def cond(st):
+            p, cost, g, lam, step, steps, lam_in = st
+            small = jnp.all(jnp.abs(step) <= tol(p + step, sd, FROZEN_SD))
+            return ~small & (steps < cfg.max_steps) & (lam < 1e3 * lam_in) & (lam <= 1e12)
+
+        def body(st):
+            p, cost, g, lam, step, steps, lam_in = st
+            q = p + step
+            cq, gq = evaluate(q, jac)
+            cq = finite_cost(cq)
+            accept = cq <= cost
+            p, cost, g = (jnp.where(accept, new, old) for new, old in ((q, p), (cq, cost),
+                                                                       (gq, g)))
+            lam = jnp.where(accept, jnp.maximum(lam / 4, 1e-9), lam * 8)
+            return p, cost, g, lam, solve(h, g, lam), steps + 1, lam_in
+
+        p, cost, g, h, jac, sd, lam, step, steps = state
+        p, cost, g, lam, step, steps, _ = jax.lax.while_loop(
+            cond, body, (p, cost, g, lam, step, steps, lam))
+        small = jnp.all(jnp.abs(step) <= tol(p + step, sd, FROZEN_SD)) & jnp.all(
+            jnp.isfinite(step))
+        return jnp.where(small, p + step, p), lam, steps
 
     def cond(state):
-        *_, steps, done, failed = state
-        return (steps < cfg.max_steps) & ~done & ~failed
+        *_, refresh, done = state[9:]
+        steps, lam = state[8], state[6]
+        return ~done & (steps < cfg.max_steps) & (lam <= 1e12) & (refresh < MAX_REFRESH)
 
     def body(state):
-        p, r, jac, cost, lam, steps, _, _ = state
-        h = jac.T @ jac
-        g = jac.T @ r
-        diag = jnp.maximum(jnp.diagonal(h), jnp.finfo(dtype).tiny)
-        step = jnp.linalg.solve(h + lam * jnp.diag(diag), -g)
-        q = p + step
-        rq, jq = linearise(q)
-        cq = cost_of(rq)
-        small = jnp.all(jnp.abs(step) <= cfg.atol + cfg.rtol * jnp.abs(q)) & jnp.isfinite(cq)
-        accept = (cq <= cost) | small
-        keep = lambda new, old: jnp.where(accept, new, old)
-        lam = jnp.where(accept, jnp.maximum(lam / 4, 1e-9), lam * 8)
-        return (keep(q, p), keep(rq, r), keep(jq, jac), keep(cq, cost), lam, steps + 1,
-                accept & small, lam > 1e12)
+        p, lam, steps = inner(state[:9])
+        cost, g, h, jac = system(p, exact=True)
+        sd = std_of(h)
+        step = solve(h, g, lam)
+        done = jnp.all(jnp.abs(step) <= tol(p + step, sd, POLISH_SD)) & jnp.all(
+            jnp.isfinite(step))
+        return (p, finite_cost(cost), g, h, jac, sd, lam, step, steps, state[9] + 1, done)
 
-    p, r, jac, _, _, steps, done, failed = jax.lax.while_loop(cond, body, init)
+    init = (p0, finite_cost(cost0), g0, h0, jac0, sd0, lam0, step0, jnp.asarray(0, jnp.int32),
+            jnp.asarray(0, jnp.int32), jnp.asarray(False))
+    p, cost, g, h, jac, sd, lam, step, steps, _, done = jax.lax.while_loop(cond, body, init)
+    # the last exact step, taken when small: the cost it predicts (the model is linear there)
+    cost_after = predict(step, jac)
+    p = jnp.where(done, p + step, p)
+    cost = jnp.where(done, cost_after, cost)
+    failed = ~done & (lam > 1e12)
     outcome = jnp.where(done, SOLVED, jnp.where(failed, FAILED, MAX_STEPS))
-    return p, r, jac, steps, outcome
+    return p, cost, h, steps, outcome
 
 
 def _status(result, finite, moved, still, sd, chi2, noiseless, saturated, cfg: Config):
@@ -274,13 +427,21 @@ def _status(result, finite, moved, still, sd, chi2, noiseless, saturated, cfg: C
     return S.where(finite, status, S.non_finite)
 
 
-def fit_one(image, offset, pose0, s0, sign, code, mask, camera: Camera, cfg: Config):
+def trip_one(x):
+    """A traced 1 from the scalar ``x`` that XLA cannot fold to a constant (x == x is false for
+    a NaN, x != x true): the trip count of :func:`hpjax.render._forward.computed_once`."""
+    return (x == x).astype(jnp.int32) + (x != x).astype(jnp.int32)
+
+
+def fit_one(image, offset, pose0, s0, sign, code, mask, camera: Camera, cfg: Config, one=None):
     """LM fit of one marker (layout ``code``: an :class:`HPCode`, or a :class:`GridCode` with a
     traced grid) on its crop; returns parameters, steps, status code, χ²_red, moved, stds and
     the fraction of modelled pixels at full scale.
 
     The model is rendered only on the ``cfg.n_near`` crop pixels nearest the code at the start
-    pose (:func:`near_count`); the other pixels' model is the background level.
+    pose (:func:`near_count`); the other pixels' model is the background level (their sums
+    enter the normal equations in closed form). ``one``: :func:`trip_one` of a value shared by
+    a vmapped batch (the image), or None (from the crop).
     """
     dtype = image.dtype
     crop = jax.lax.dynamic_slice(image, (offset[0], offset[1]), cfg.crop).reshape(-1)
@@ -290,6 +451,7 @@ def fit_one(image, offset, pose0, s0, sign, code, mask, camera: Camera, cfg: Con
     crop = jnp.where(usable, crop, 0.0)
     enough = jnp.sum(mask * usable) >= 0.5 * jnp.sum(mask)
     mask = mask * usable
+    one = trip_one(crop[0]) if one is None else one
     half = cfg.n_modules * cfg.period / 4  # half side (physical units)
     x0 = pose0[0] - offset[1].astype(dtype)
     y0 = pose0[1] - offset[0].astype(dtype)
@@ -297,56 +459,117 @@ def fit_one(image, offset, pose0, s0, sign, code, mask, camera: Camera, cfg: Con
     sig0 = jnp.asarray(camera.psf_sigma, dtype)
     radius = half / s0
     saturation = None if camera.full_well is None else camera.full_well / camera.gain
-    near, px, py, far = _near_pixels(x0, y0, th0, s0, cfg, dtype)
+    near, at, used, px, py, far = _near_pixels(x0, y0, th0, s0, cfg, dtype)
+    pose_start = Pose(x0, y0, th0)
 
-    def coverage(x, y, th, s, sig, jacobian=False):
-        return coverage_at(code, Pose(x, y, th), s, sig, px, py, cfg.quadrature, cfg.reach,
-                           cfg.chunk, low=True, jacobian=jacobian)
+    if cfg.reach is None:  # sizes unknown at trace time: the general kernel on the whole grid
+        def coverage_on(pix, x, y, th, s, sig, jacobian, order):
+            return coverage_at(code, Pose(x, y, th), s, sig, pix[0], pix[1], order, None,
+                               cfg.chunk, low=True, jacobian=jacobian)
 
-    cov0 = jnp.zeros(crop.shape, dtype).at[near].set(sign * coverage(x0, y0, th0, s0, sig0))
-    b0, c0 = _linear_levels(crop, mask, cov0, camera, dtype)
-    inv_std, noiseless = _noise_weights(b0 + c0 * cov0, mask, camera)
+        pixels = (px, py)
+    else:  # the fit's kernel on a window placed once, at the start
+        def coverage_on(pix, x, y, th, s, sig, jacobian, order):
+            out = fit_coverage(code, pix, pose_start, s0, Pose(x, y, th), s, sig, order,
+                               jacobian, one)
+            if not jacobian:
+                return out.astype(dtype)
+            return out[0].astype(dtype), jnp.stack(out[1], axis=-1).astype(dtype)
+
+        pixels = fit_pixels(code, pose_start, s0, px, py, cfg.reach)
+
+    cov0 = coverage_on(pixels, x0, y0, th0, s0, sig0, False, cfg.quadrature)
+    cov0_crop = jnp.zeros(crop.shape, dtype).at[near].set(sign * cov0, mode="drop")
+    b0, c0 = _linear_levels(crop, mask, cov0_crop, camera, dtype)
+    inv_std, noiseless = _noise_weights(b0 + c0 * cov0_crop, mask, camera)
     start = (x0, y0, th0, s0, b0, c0, sig0, radius)
-    data = (crop[near], inv_std[near], crop, inv_std * far)
+    in_code = (mask[at] * used > 0) & (jnp.abs(cov0) > 0.5)  # (for the saturation check)
+    at_all = at
+    n_used = jnp.sum((mask > 0) * far) + jnp.sum((mask[at] > 0) * used)
+    if cfg.n_fit:  # only the pixels that carry the information (module edges, a few flat)
+        keep, kept = _select(cov0, used, at, cfg, dtype)
+        at, used, cov0 = at[keep], used[keep] * kept, cov0[keep]
+        pixels = jax.tree.map(lambda a: a[..., keep], pixels)
+        n_used = jnp.sum((mask > 0) * far) + jnp.sum((mask[at] > 0) * used)
+    img_near, w_near = crop[at], inv_std[at] * used
 
-    def linearise(p):
-        """Residuals and their Jacobian in the scaled parameters (:func:`unpack`)."""
-        img_near, w_near, img, w_far = data
+    def coverage(*args):
+        return coverage_on(pixels, *args)
+
+    # the far pixels (model: the background) through three sums, centred on b0
+    w2_far = (inv_std * far) ** 2
+    dev = crop - b0
+    f0, f1, f2 = jnp.sum(w2_far), jnp.sum(w2_far * dev), jnp.sum(w2_far * dev * dev)
+    unit_b = jnp.zeros(cfg.n_par, dtype).at[4].set(1.0)
+
+    def residuals(p, cov):
+        """Near residuals, and the far pixels' cost and −½ its derivative in the level."""
         x, y, th, s, b, c, sig = unpack(p, start, cfg)
-        cov, dcov = coverage(x, y, th, s, sig, jacobian=True)
         model = signal_levels(cov, b, c, sign, saturation)
         bg = b if saturation is None else jnp.minimum(b, saturation)
-        c0 = start[5]
+        d = bg - b0
+        return w_near * (img_near - model), f2 - 2 * d * f1 + d * d * f0, f1 - d * f0
+
+    def far_slope(p):
+        """∂(far residual)/∂p₄ per unit weight: −c₀ where the background is not clipped."""
+        if saturation is None:
+            return -start[5]
+        return -start[5] * (unpack(p, start, cfg)[4] < saturation).astype(dtype)
+
+    def jacobian(p, cov, dcov):
+        """The near residuals' Jacobian in the scaled parameters (:func:`unpack`)."""
+        x, y, th, s, b, c, sig = unpack(p, start, cfg)
         # d(physical)/d(scaled): x, y, θ, s, σ; the levels' columns are b: c₀, c: c₀·cov
         chain = jnp.stack([jnp.ones_like(x), jnp.ones_like(x), 1 / radius, s / radius,
                            jnp.asarray(sig, dtype)])
         dmodel = sign * c * dcov * chain[None, :]
-        dmodel = [dmodel[:, 0], dmodel[:, 1], dmodel[:, 2], dmodel[:, 3],
-                  jnp.full_like(cov, c0), sign * c0 * cov] + (
-                      [dmodel[:, 4]] if cfg.fit_psf else [])
+        cols = [dmodel[:, 0], dmodel[:, 1], dmodel[:, 2], dmodel[:, 3],
+                jnp.full_like(cov, start[5]), sign * start[5] * cov] + (
+                    [dmodel[:, 4]] if cfg.fit_psf else [])
         free = jnp.ones_like(cov) if saturation is None else (
             b + sign * c * cov < saturation).astype(dtype)
-        free_bg = jnp.ones((), dtype) if saturation is None else (b < saturation).astype(dtype)
-        zero_far = jnp.zeros_like(w_far)
-        jac_near = jnp.stack(dmodel, axis=-1) * (-w_near * free)[:, None]
-        jac_far = jnp.stack([zero_far] * 4 + [-w_far * c0 * free_bg] + [zero_far] * (
-            cfg.n_par - 5), axis=-1)
-        r = jnp.concatenate([w_near * (img_near - model), w_far * (img - bg)])
-        return r, jnp.concatenate([jac_near, jac_far])
+        return jnp.stack(cols, axis=-1) * (-w_near * free)[:, None]
 
-    p, r, jac, n_steps, result = levenberg_marquardt(linearise, cfg.n_par, dtype, cfg)
-    dof = jnp.maximum(jnp.sum(mask > 0) - cfg.n_par, 1)
-    chi2, sd = _uncertainty(r, jac, dof, noiseless, cfg)
+    def system(p, exact):
+        x, y, th, s, _, _, sig = unpack(p, start, cfg)
+        if exact:
+            cov, dcov = coverage(x, y, th, s, sig, True, cfg.quadrature)
+        else:  # one node per pixel: a cheap Jacobian for the first steps; the model is exact
+            cov, dcov = cov0, coverage(x, y, th, s, sig, True, 1)[1]
+        r, far_cost, far_grad = residuals(p, cov)
+        jac = jacobian(p, cov, dcov)
+        slope = far_slope(p)
+        h = jac.T @ jac + (slope * slope * f0) * jnp.outer(unit_b, unit_b)
+        g = jac.T @ r + (slope * far_grad) * unit_b
+        level = unpack(p, start, cfg)[4]
+        d = (level if saturation is None else jnp.minimum(level, saturation)) - b0
+        return jnp.sum(r * r) + far_cost, g, h, (jac, slope, r, d)
+
+    def evaluate(q, kept):
+        jac, slope = kept[:2]
+        x, y, th, s, _, _, sig = unpack(q, start, cfg)
+        r, far_cost, far_grad = residuals(q, coverage(x, y, th, s, sig, False, cfg.quadrature))
+        return jnp.sum(r * r) + far_cost, jac.T @ r + (slope * far_grad) * unit_b
+
+    def predict(step, kept):
+        jac, slope, r, d = kept
+        r_new = r + jac @ step
+        d = d - slope * step[4]  # the far pixels' level after the step, relative to b0
+        return jnp.sum(r_new * r_new) + f2 - 2 * d * f1 + d * d * f0
+
+    p, cost, fisher, n_steps, result = gauss_newton(system, evaluate, predict, cfg.n_par,
+                                                    dtype, noiseless, cfg)
+    dof = jnp.maximum(n_used - cfg.n_par, 1)
+    chi2, sd = _uncertainty(cost, fisher, dof, noiseless, cfg)
 
     x, y, th, s, b, c, sig = unpack(p, start, cfg)
     moved = jnp.max(jnp.linalg.norm(corners(x, y, th, s, half) - corners(x0, y0, th0, s0, half),
                                     axis=-1))
-    in_code = (mask[near] > 0) & (jnp.abs(cov0[near]) > 0.5)
     if cfg.full_scale is None:
         sat_frac = jnp.zeros((), dtype)
     else:  # pixels on a full-scale plateau (isolated clipped noise peaks do not count)
         top = plateau((crop >= cfg.full_scale - 0.5).reshape(cfg.crop)).reshape(-1)
-        sat_frac = jnp.sum(in_code & top[near]) / jnp.maximum(jnp.sum(in_code), 1)
+        sat_frac = jnp.sum(in_code & top[at_all]) / jnp.maximum(jnp.sum(in_code), 1)
     finite = jnp.all(jnp.isfinite(p)) & jnp.isfinite(chi2) & enough
     status = _status(result, finite, moved, jnp.all(p == 0), sd, chi2, noiseless,
                      sat_frac > SATURATED_FRACTION, cfg)
@@ -369,8 +592,8 @@ class RefineResult(eqx.Module):
     background, contrast : fitted levels (DN). psf_sigma : fitted (or fixed) PSF σ (px).
     status : int, index into :data:`REFINE_STATUS` (:class:`RefineStatus`; 0 "converged",
         1 "max-steps": both keep the fit; the others keep the start); ``.status_name`` reads it.
-    steps : LM steps taken. chi2 : reduced χ² (the residual variance in DN² for a noiseless
-        camera). moved : largest corner displacement from the start (px).
+    steps : model evaluations of the fit's steps. chi2 : reduced χ² (the residual variance in
+        DN² for a noiseless camera). moved : largest corner displacement from the start (px).
     std : Gauss–Newton standard errors of (x px, y px, θ rad, pixel size), (*batch, 4).
     saturated : fraction of the code's dot-coloured pixels on a full-scale plateau (0 when the
         full scale is unknown: a camera without ``bits``).
@@ -423,11 +646,13 @@ def fit_batch(image, offsets, poses0, s0, signs, grids, masks, camera, cfg):
     """:func:`fit_one` of markers with the layouts ``grids`` on crops of one image (vmapped)."""
     _TRACES[0] += 1
 
-    def one(o, p, s, sg, g, m):
-        return fit_one(image, o, p, s, sg, GridCode(cfg.n_modules, cfg.period, g), m, camera,
-                       cfg)
+    one = trip_one(image.reshape(-1)[0])  # shared by the batch: the kernels' trip count
 
-    return jax.vmap(one)(offsets, poses0, s0, signs, grids, masks)
+    def one_marker(o, p, s, sg, g, m):
+        return fit_one(image, o, p, s, sg, GridCode(cfg.n_modules, cfg.period, g), m, camera,
+                       cfg, one)
+
+    return jax.vmap(one_marker)(offsets, poses0, s0, signs, grids, masks)
 
 
 @eqx.filter_jit
@@ -437,10 +662,12 @@ def fit_images(images, poses0, s0, masks, camera, code, cfg):
     sign = jnp.asarray(1.0 if camera.polarity == "bright" else -1.0, images.dtype)
     zero = jnp.zeros(2, jnp.int32)
 
-    def one(img, p, s, m):
-        return fit_one(img, zero, p, s, sign, code, m, camera, cfg)
+    one = trip_one(images.reshape(-1)[0])  # shared by the batch: the kernels' trip count
 
-    out, steps, status, chi2, moved, std, sat = jax.vmap(one)(images, poses0, s0, masks)
+    def one_image(img, p, s, m):
+        return fit_one(img, zero, p, s, sign, code, m, camera, cfg, one)
+
+    out, steps, status, chi2, moved, std, sat = jax.vmap(one_image)(images, poses0, s0, masks)
     return RefineResult(pose=Pose(out[:, 0], out[:, 1], wrap_angle(out[:, 2])),
                         pixel_size=out[:, 3], background=out[:, 4], contrast=out[:, 5],
                         psf_sigma=out[:, 6], status=status, steps=steps, chi2=chi2,
