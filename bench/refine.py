@@ -9,14 +9,18 @@ estimate would be (0.05 px, 1 mrad, 1e-3 in pixel size). It times the first ``re
 markers in one call (four codes of a 768² frame at 8 px period, per marker), and one 256×256
 complex FFT (complex128: refine fits in float64 with x64 on, as here) in the same run, and
 prints the ratios refine / FFT per marker (wall time, and processor time of all threads, the
-steadier measure on a shared machine), the LM steps, the pose errors and the standard
-errors; then a breakdown of one steady-state fit into the model, its Jacobian and the rest
-(solver and standard errors). No thresholds.
+steadier measure on a shared machine), the steps (model evaluations), the pose errors, the
+standard errors, and the Fisher information the fit keeps: (bound / standard error)² of x, y,
+θ and the pixel size, the smallest of the four, with the bound of :func:`hpjax.crlb` on the
+whole image at the fitted parameters (background, contrast and PSF σ unknown), the fit's
+standard errors from the pixels it uses (for 32 px codes, the pixels near the module edges
+and a sample of the rest). No thresholds.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 
 import jax
 
@@ -79,18 +83,34 @@ def main(argv=None) -> None:
     t_fft = min(t_fft, fft_seconds(256, jnp.float64))  # again: shared machines are noisy
     c_fft = fft_cpu_seconds(256, jnp.float64)
     print(f"fft 256² (complex128): {t_fft * 1e3:.3f} ms wall, {c_fft * 1e3:.3f} ms processor")
-    print(f"{'case':24} {'first s':>8} {'ms/marker':>10} {'/fft':>8} {'cpu/fft':>8}  steps  "
-          f"err x, y (px)        std x (px)")
+    print(f"{'case':24} {'first s':>8} {'ms/marker':>10} {'/fft':>8} {'cpu/fft':>8}  info   "
+          f"steps  err x, y (px)        std x (px)")
     for name, t_first, t, t_cpu, out, truths in rows:
         q = [m.quality for m in out]
+        info = _information(out[0], cases()[name][2])
         errs = "; ".join(f"{float(m.pose.x) - x:+.1e} {float(m.pose.y) - y:+.1e}"
                          for m, (x, y, _) in zip(out, truths, strict=True))
         sds = ", ".join(f"{x['refine_std_x']:.1e}" for x in q)
         print(f"{name:24} {t_first:8.2f} {t * 1e3:10.1f} {t / t_fft:8.0f} {t_cpu / c_fft:8.0f}  "
-              f"{','.join(str(x['refine_steps']) for x in q):5}  {errs}  "
+              f"{info:.3f}  {','.join(str(x['refine_steps']) for x in q):5}  {errs}  "
               f"{sds}  "
               f"[{', '.join(x['refine_status'] for x in q)}]")
 
+
+def _information(mk, camera) -> float:
+    """The smallest of (bound / standard error)² of x, y, θ and the pixel size of a refined
+    marker: the fraction of the whole image's Fisher information its fit keeps."""
+    q = mk.quality
+    if not camera.read_noise > 0:  # no noise model: no bound
+        return float("nan")
+    at = dataclasses.replace(camera, pixel_size=mk.pixel_size, background=q["background"],
+                             contrast=q["contrast"], psf_sigma=q["psf_sigma"])
+    code = hpjax.HPCode(mk.n_modules, mk.period, mk.id)
+    bound = np.asarray(hpjax.crlb(code, mk.pose, at,
+                                  nuisance=("background", "contrast", "psf_sigma")).std[:4])
+    std = np.array([q["refine_std_x"], q["refine_std_y"], q["refine_std_theta"],
+                    q["refine_std_pixel_size"]])
+    return float(np.min((bound / std) ** 2))
 
 
 if __name__ == "__main__":
