@@ -10,14 +10,13 @@ import pytest
 from scipy import special
 
 import hpjax
+from hpjax.render._fit_kernel import fit_coverage, fit_pixels
 from hpjax.render._forward import (
     aperture_error,
     code_coverage,
     coverage_at,
     coverage_jacobian,
     erf_and_gauss,
-    fit_coverage,
-    fit_pixels,
     noise_free_image,
     quadrature_order,
     window_reach,

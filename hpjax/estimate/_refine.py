@@ -206,7 +206,7 @@ def refine_batch(
 
 
 def fit_reach(code: HPCode, pixel_size: float, sigma_cap: float) -> float | None:
-    """The module reach of the fit's window (:func:`hpjax.render._forward.fit_pixels`): the PSF
+    """The module reach of the fit's window (:func:`hpjax.render._fit_kernel.fit_pixels`): the PSF
     to ``FIT_TAIL_SIGMAS`` of the largest σ fitted, plus the largest move of an accepted fit
     (``MAX_MOVE``: the window is placed once, at the start)."""
     return window_reach(code, pixel_size, sigma_cap, margin_px=MAX_MOVE,

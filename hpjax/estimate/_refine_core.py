@@ -21,14 +21,8 @@ from .._pose import Pose, wrap_angle
 from .._status import status_names
 from ..layout import HPCode
 from ..render._camera import Camera
-from ..render._forward import (
-    TAIL_SIGMAS,
-    coverage_at,
-    fit_coverage,
-    fit_pixels,
-    pixel_variance,
-    signal_levels,
-)
+from ..render._fit_kernel import fit_coverage, fit_pixels
+from ..render._forward import TAIL_SIGMAS, coverage_at, pixel_variance, signal_levels
 from ._saturation import SATURATED_FRACTION, plateau
 
 
@@ -429,7 +423,7 @@ def _status(result, finite, moved, still, sd, chi2, noiseless, saturated, cfg: C
 
 def trip_one(x):
     """A traced 1 from the scalar ``x`` that XLA cannot fold to a constant (x == x is false for
-    a NaN, x != x true): the trip count of :func:`hpjax.render._forward.computed_once`."""
+    a NaN, x != x true): the trip count of :func:`hpjax.render._fit_kernel.computed_once`."""
     return (x == x).astype(jnp.int32) + (x != x).astype(jnp.int32)
 
 

@@ -15,9 +15,7 @@ within the PSF's reach (beyond, erf = ∓1 to within 1e-10). The derivatives are
 (custom JVPs). The pixel aperture (a 1 px box) is integrated by Gauss–Legendre quadrature of
 the smooth blurred field.
 
-The refinement evaluates its model through :func:`fit_pixels` and :func:`fit_coverage`: the
-same sums in float32, each pixel's module window placed once at the fit's start, written as
-vectorised loops over pixel arrays (tested equal to the general kernel to float32 rounding).
+The refinement's float32 fast path of these sums is :mod:`hpjax.render._fit_kernel`.
 
 In float64 the erf is evaluated as 1 − exp(−z²)·erfcx(|z|) with erfcx a Chebyshev series in
 t = (|z| − 2)/(|z| + 2) (:func:`erf_and_gauss`): branch-free, so it vectorises (≈ 5× faster
@@ -30,7 +28,6 @@ from __future__ import annotations
 import functools
 import math
 from collections.abc import Sequence
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -134,9 +131,9 @@ def window_reach(code: HPCode, pixel_size, psf_sigma, margin_px: float = 0.0,
     edge that one of its nodes sees before the erf saturates (``tail_sigmas``·σ, by default
     ``TAIL_SIGMAS``) lies within R = (``tail_sigmas``·σ + 0.75 px + ``margin_px``)/module of the
     centre, rounded up to a quarter module (``margin_px``: how far the code may move from the
-    pose the window is placed at; :func:`fit_pixels`). None when the pixel size or σ are traced
-    (unknown at trace time) or when the window of :func:`window_edges` edges would span the grid
-    anyway: the whole grid is used then.
+    pose the window is placed at; :func:`hpjax.render._fit_kernel.fit_pixels`). None when the
+    pixel size or σ are traced (unknown at trace time) or when the window of
+    :func:`window_edges` edges would span the grid anyway: the whole grid is used then.
     """
     try:
         s = float(np.asarray(pixel_size))
@@ -383,190 +380,6 @@ def coverage_jacobian(code: HPCode, pose, pixel_size, psf_sigma, px, py, order: 
     jac = jnp.stack([-scale * (c * ga - s * gb), -scale * (s * ga + c * gb), d_theta,
                      d_scale / pixel_size, scale * gs], axis=-1)
     return out @ wq, jac
-
-
-class FitPixels(NamedTuple):
-    """Per-pixel data of :func:`fit_coverage` for a fixed set of pixels, placed once at a
-    starting pose (:func:`fit_pixels`): everything of the kernel that does not change while a
-    fit moves the code by less than the window's margin.
-
-    ``dxp, dyp`` (P,): the pixel centres minus the starting position (px); ``fa, fb`` (P,): the
-    window's first column and row edge minus the pixel centre's module coordinates at the start;
-    ``w`` (m, m, P), ``v`` (m, P), ``u`` (m, P), ``k`` (P,): the window's coverage as a bilinear
-    form of the edge erfs, Σ w_ij·E_b,i·E_a,j + Σ v_i·E_b,i + Σ u_j·E_a,j + k (row edges i,
-    column edges j: the corner, row-edge, column-edge and constant terms of the m + 1 window
-    cells per axis). All float32.
-    """
-
-    dxp: jax.Array
-    dyp: jax.Array
-    fa: jax.Array
-    fb: jax.Array
-    w: jax.Array
-    v: jax.Array
-    u: jax.Array
-    k: jax.Array
-
-
-def fit_pixels(code: HPCode, pose, pixel_size, px, py, reach: float, modules=None) -> FitPixels:
-    """:class:`FitPixels` of one code at pixel centres ``px, py`` (flat, px) for a code at
-    ``pose``/``pixel_size``; ``reach`` (static, modules) from :func:`window_reach` with the
-    largest move of the fit as its margin; ``modules`` as in :func:`code_coverage` (any grid,
-    separable or not)."""
-    dtype = px.dtype
-    f32 = jnp.float32
-    n = code.n_modules
-    scale = pixel_size / code.module_size
-    c, s = jnp.cos(pose.theta), jnp.sin(pose.theta)
-    dx, dy = px - pose.x, py - pose.y
-    a0 = (c * dx + s * dy) * scale + n / 2
-    b0 = (-s * dx + c * dy) * scale + n / 2
-    m = window_edges(code, reach)
-    pad = m + 1
-    col0 = jnp.clip(jnp.ceil(a0 - reach).astype(jnp.int32), -m, n)
-    row0 = jnp.clip(jnp.ceil(b0 - reach).astype(jnp.int32), -m, n)
-    grid = jnp.pad(jnp.asarray(code.modules if modules is None else modules, f32), pad)
-    # the weights of every window position (row0, col0 in −m … N), then one row per pixel
-    side = n + m + 1
-    block = jnp.stack([jnp.stack([grid[i:i + side, j:j + side] for j in range(m + 1)])
-                       for i in range(m + 1)])  # (m+1, m+1, side, side): cell (i, j) of each
-    dc = block[:, :-1] - block[:, 1:]  # column-edge weights of each window row (m+1, m, …)
-    cc = 0.5 * (block[:, 0] + block[:, -1])  # and its constant (m+1, …)
-    w, v = 0.25 * (dc[:-1] - dc[1:]), 0.5 * (cc[:-1] - cc[1:])
-    u, k = 0.25 * (dc[0] + dc[m]), 0.5 * (cc[0] + cc[m])
-    table = jnp.concatenate([w.reshape(m * m, -1), v.reshape(m, -1), u.reshape(m, -1),
-                             k.reshape(1, -1)]).T  # (positions, m² + 2m + 1)
-    rows = jnp.take(table, (row0 + m) * side + (col0 + m), axis=0).T  # (m² + 2m + 1, P)
-    return FitPixels(dxp=dx.astype(f32), dyp=dy.astype(f32),
-                     fa=(col0.astype(dtype) - a0).astype(f32),
-                     fb=(row0.astype(dtype) - b0).astype(f32),
-                     w=rows[:m * m].reshape(m, m, -1), v=rows[m * m:m * m + m],
-                     u=rows[m * m + m:m * m + 2 * m], k=rows[-1])
-
-
-def computed_once(fn, args, one):
-    """``fn(*args)`` (pytrees of arrays) evaluated inside a while loop of ``one`` trip (a traced
-    1 that XLA cannot see is 1), ``args`` passed through a select on the trip counter so that
-    the work stays inside the loop: a computation boundary, so that XLA neither fuses (and
-    recomputes) the result into each of its consumers nor merges the erfs of several such
-    sums into arrays kept in memory (an optimisation barrier does neither on a CPU)."""
-    shapes = jax.eval_shape(fn, *args)
-    init = (jnp.zeros((), jnp.int32), jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), shapes))
-
-    def body(state):
-        i = state[0]
-        live = jax.tree.map(lambda a: jnp.where(i >= 0, a, jnp.zeros_like(a)), args)
-        return i + 1, fn(*live)
-
-    return jax.lax.while_loop(lambda state: state[0] < one, body, init)[1]
-
-
-def fit_coverage(code: HPCode, fp: FitPixels, pose0, pixel_size0, pose, pixel_size, psf_sigma,
-                 order: int, jacobian: bool = False, one=None):
-    """The coverage of :func:`code_coverage` (``low=True``) at the pixels of ``fp`` (placed at
-    ``pose0``/``pixel_size0``) for the code at ``pose``/``pixel_size``/``psf_sigma``, and with
-    ``jacobian`` its derivatives in x, y, θ, the pixel size and σ (a tuple of five (P,)), as
-    :func:`coverage_jacobian`: the refinement's fast path, float32 throughout.
-
-    The same sums as :func:`_grid_nodes` (a window of m edges per axis, ``order``² Gauss–Legendre
-    nodes per pixel, the erf in float32), written for a CPU: the window is the one placed at the
-    start (its margin covers the move), the node coordinates are the start's plus the change of
-    the pose (small, so float32 keeps the pose's resolution), and the sums over the edges are
-    unrolled into elementwise operations on pixel arrays, one pass over the nodes per sum (the
-    value, and five for the derivatives; vectorised loops: the batched small contractions of
-    the general kernel are several times slower). ``one``: a traced 1 (see
-    :func:`computed_once`); given, each sum is computed once whatever uses it.
-    """
-    f32 = jnp.float32
-    m = fp.w.shape[0]
-    k0 = pixel_size0 / code.module_size
-    k = pixel_size / code.module_size
-    c0, s0 = jnp.cos(pose0.theta), jnp.sin(pose0.theta)
-    c, s = jnp.cos(pose.theta), jnp.sin(pose.theta)
-    ex, ey = pose.x - pose0.x, pose.y - pose0.y
-    # a(p) − a(p₀) = α·dxp + β·dyp + γ_a, b(p) − b(p₀) = −β·dxp + α·dyp + γ_b (small)
-    alpha = jnp.asarray(k * c - k0 * c0, f32)
-    beta = jnp.asarray(k * s - k0 * s0, f32)
-    gam_a = jnp.asarray(-k * (c * ex + s * ey), f32)
-    gam_b = jnp.asarray(-k * (-s * ex + c * ey), f32)
-    fa = fp.fa - (alpha * fp.dxp + beta * fp.dyp + gam_a)
-    fb = fp.fb - (alpha * fp.dyp - beta * fp.dxp + gam_b)
-    sigma_m = jnp.asarray(psf_sigma * k, f32)
-    inv = 1 / (math.sqrt(2) * sigma_m)
-    cf, sf, kf = (jnp.asarray(v, f32) for v in (c, s, k))
-    t, wt = gauss_legendre(order)
-    nodes = [(float(tx), float(ty), float(wx * wy)) for tx, wx in zip(t, wt, strict=True)
-             for ty, wy in zip(t, wt, strict=True)]
-
-    def node_term(kind, fa, fb, inv, tx, ty):
-        """One node's term of a sum (P,) (see ``node_sum``), the node at (tx, ty) px from the
-        pixel centre."""
-        w = [[fp.w[i, j] for j in range(m)] for i in range(m)]
-        need_a = kind != "pa"  # erf of the column edges (for the row sums)
-        need_b = kind != "pb"
-        da = (cf * tx + sf * ty) * kf  # the node's offset from the pixel centre (modules)
-        db = (cf * ty - sf * tx) * kf
-        za = [(fa + (j - da)) * inv for j in range(m)]
-        zb = [(fb + (i - db)) * inv for i in range(m)]
-        if need_a:
-            ea = [jax.scipy.special.erf(z) for z in za]
-            rows = [sum(w[i][j] * ea[j] for j in range(m)) + fp.v[i] for i in range(m)]
-        if need_b:
-            eb = [jax.scipy.special.erf(z) for z in zb]
-        if kind == "value":
-            return (sum(rows[i] * eb[i] for i in range(m))
-                    + sum(fp.u[j] * ea[j] for j in range(m)) + fp.k)
-        if need_b:
-            cols = [sum(w[i][j] * eb[i] for i in range(m)) + fp.u[j] for j in range(m)]
-            ga = [jnp.exp(-z * z) for z in za]
-        if need_a:
-            gb = [jnp.exp(-z * z) for z in zb]
-        if kind == "ps":
-            return (sum(cols[j] * za[j] * ga[j] for j in range(m))
-                    + sum(rows[i] * zb[i] * gb[i] for i in range(m)))
-        pa = sum(cols[j] * ga[j] for j in range(m)) if need_b else 0.0
-        pb = sum(rows[i] * gb[i] for i in range(m)) if need_a else 0.0
-        return {"pa": pa, "pb": pb, "mt": db * pa - da * pb, "ms": da * pa + db * pb}[kind]
-
-    def node_sum(kind, fa, fb, inv):
-        """One of the kernel's sums over the nodes (P,): "value"; or, of the node's ∂/∂a, ∂/∂b
-        and σ·∂/∂σ (up to constant factors), "pa", "pb", "ps", and the moments "mt" (θ) and
-        "ms" (scale) of ∂/∂a, ∂/∂b over the nodes' offsets within the pixel. A loop over the
-        nodes, ``order`` of them per iteration (each iteration one vectorised loop over the
-        pixels; unrolling all nodes compiles several times longer for ≈ 15 % less time)."""
-        if len(nodes) == 1:
-            return node_term(kind, fa, fb, inv, *nodes[0][:2])
-        table = jnp.asarray(nodes, f32)
-
-        def add(q, total):
-            tx, ty, wq = table[q]
-            return total + wq * node_term(kind, fa, fb, inv, tx, ty)
-
-        return jax.lax.fori_loop(0, len(nodes), add, jnp.zeros_like(fa), unroll=order)
-
-    def one_sum(kind):
-        args = (fa, fb, inv)
-        fn = functools.partial(node_sum, kind)
-        return fn(*args) if one is None else computed_once(fn, args, one)
-
-    val = one_sum("value")
-    if not jacobian:
-        return val
-    # one pass per sum: XLA's CPU compiler does not fuse several outputs into one loop, and
-    # sums that share their erfs would keep every node's erfs in memory (several times slower)
-    acc = {kind: one_sum(kind) for kind in ("pa", "pb", "ps", "mt", "ms")}
-    # ∂E/∂a = −(2/√π)·exp(−z²)/(√2 σ), ∂E/∂σ = −(2/√π)·z·exp(−z²)/σ (σ in modules)
-    g = -2 / math.sqrt(math.pi)
-    g_a, g_b, m_t, m_s = (g * inv * acc[kind] for kind in ("pa", "pb", "mt", "ms"))
-    g_s = (g / sigma_m) * acc["ps"]
-    # the pixel centre's module coordinates at the pose, less N/2 (the chain rule's lever arms)
-    dx, dy = fp.dxp - jnp.asarray(ex, f32), fp.dyp - jnp.asarray(ey, f32)
-    a_c = (cf * dx + sf * dy) * kf
-    b_c = (cf * dy - sf * dx) * kf
-    d_theta = g_a * b_c - g_b * a_c + m_t
-    d_scale = g_a * a_c + g_b * b_c + m_s + sigma_m * g_s
-    return val, (-kf * (cf * g_a - sf * g_b), -kf * (sf * g_a + cf * g_b), d_theta,
-                 d_scale / jnp.asarray(pixel_size, f32), kf * g_s)
 
 
 def image_windows(codes, pixel_size, reaches, shape) -> tuple[tuple[int, int] | None, ...]:
