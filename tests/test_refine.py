@@ -345,7 +345,7 @@ def test_selected_pixels_keep_the_information():
     keeps ≥ 98 % of the whole image's Fisher
     information on x, y, θ and the pixel size ((bound / standard error)², the bound of
     hpjax.crlb with the levels and σ unknown)."""
-    from hpjax.estimate._refine_core import fit_count, near_count
+    from hpjax.estimate._refine_pixels import fit_count, near_count
 
     code = hpjax.HPCode(17, 16.0, 1)
     cam = hpjax.Camera((224, 224), pixel_size=1.0, psf_sigma=1.0, background=100.0,

@@ -3,7 +3,7 @@
 Each marker's pose (x, y, θ) and pixel size are fitted, with the background, contrast and PSF σ
 as nuisance parameters, by Levenberg–Marquardt with a kept Jacobian (a cheap one at the start,
 an exact closed-form one at the end, model evaluations between; the model's erf sums in
-float32; :func:`hpjax.estimate._refine_core.gauss_newton`) on a square crop of the image around
+float32; :func:`hpjax.estimate._refine_solver.gauss_newton`) on a square crop of the image around
 the marker — for modules of 8 px and more, on the crop's pixels near the module edges and a
 sample of the rest (≥ 98 % of the Fisher information) — against the forward model of
 :mod:`hpjax.render._forward` — the model
@@ -35,22 +35,10 @@ from ..render._camera import Camera
 from ..render._forward import chunk_size, quadrature_order, window_reach
 from ..render._validate import check_int, check_number, concrete
 from ._marker import STATUS_OK, Marker
-from ._refine_core import (
-    FIT_TAIL_SIGMAS,
-    KEPT,
-    MAX_MOVE,
-    REFINE_STATUS,
-    SIGMA_HEADROOM,
-    Config,
-    RefineResult,
-    RefineStatus,
-    corners,
-    fit_batch,
-    fit_count,
-    fit_images,
-    near_count,
-    near_margin,
-)
+from ._refine_config import FIT_TAIL_SIGMAS, MAX_MOVE, SIGMA_HEADROOM, Config
+from ._refine_core import corners, fit_batch, fit_images
+from ._refine_pixels import fit_count, near_count, near_margin
+from ._refine_result import KEPT, REFINE_STATUS, RefineResult, RefineStatus
 from ._saturation import full_scale_level
 
 __all__ = ["REFINE_STATUS", "RefineResult", "RefineStatus", "refine", "refine_batch"]
