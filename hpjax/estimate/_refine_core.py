@@ -12,6 +12,8 @@ Processing, Vol. 1*, 1993, ch. 7: the MLE is asymptotically efficient).
 
 from __future__ import annotations
 
+import functools
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -111,70 +113,57 @@ def trip_one(x):
     return (x == x).astype(jnp.int32) + (x != x).astype(jnp.int32)
 
 
-def fit_one(image, offset, pose0, s0, sign, code, mask, camera: Camera, cfg: Config, one=None):
-    """LM fit of one marker (layout ``code``: an :class:`HPCode`, or a :class:`GridCode` with a
-    traced grid) on its crop; returns parameters, steps, status code, χ²_red, moved, stds and
-    the fraction of modelled pixels at full scale.
-
-    The model is rendered only on the ``cfg.n_near`` crop pixels nearest the code at the start
-    pose (:func:`near_count`); the other pixels' model is the background level (their sums
-    enter the normal equations in closed form). ``one``: :func:`trip_one` of a value shared by
-    a vmapped batch (the image), or None (from the crop).
-    """
-    dtype = image.dtype
+def _usable_crop(image, offset, mask, cfg: Config):
+    """The marker's crop of ``image`` at ``offset`` (row, col) and its mask, both flat, with
+    the non-finite pixels (dead, NaN-flagged) set to 0 and given zero weight, and whether at
+    least half of the mask's weight is left (else the fit is "non-finite")."""
     crop = jax.lax.dynamic_slice(image, (offset[0], offset[1]), cfg.crop).reshape(-1)
     mask = mask.reshape(-1)
-    # non-finite pixels (dead, NaN-flagged) get zero weight; fewer than half left: "non-finite"
     usable = jnp.isfinite(crop)
     crop = jnp.where(usable, crop, 0.0)
     enough = jnp.sum(mask * usable) >= 0.5 * jnp.sum(mask)
-    mask = mask * usable
-    one = trip_one(crop[0]) if one is None else one
-    half = cfg.n_modules * cfg.period / 4  # half side (physical units)
-    x0 = pose0[0] - offset[1].astype(dtype)
-    y0 = pose0[1] - offset[0].astype(dtype)
-    th0 = pose0[2]
-    sig0 = jnp.asarray(camera.psf_sigma, dtype)
-    radius = half / s0
-    saturation = None if camera.full_well is None else camera.full_well / camera.gain
-    near, at, used, px, py, far = near_pixels(x0, y0, th0, s0, cfg, dtype)
-    pose_start = Pose(x0, y0, th0)
+    return crop, mask * usable, enough
 
+
+def _coverage_model(code, pose_start, s0, px, py, cfg: Config, dtype, one):
+    """The code's coverage model on the modelled pixel centres ``px, py`` (px): a function
+    ``coverage_on(pixels, x, y, θ, s, σ, jacobian, order)`` → the coverage (P,) and with
+    ``jacobian`` its (P, 5) derivatives in x, y, θ, s and σ, in ``dtype``; and its ``pixels``.
+
+    The fit kernel (:mod:`hpjax.render._fit_kernel`) on windows placed once at ``pose_start``
+    (px, rad) and pixel size ``s0``; the general kernel on the whole grid when the sizes are
+    unknown at trace time (``cfg.reach`` None). ``one``: the kernel's trip count.
+    """
     if cfg.reach is None:  # sizes unknown at trace time: the general kernel on the whole grid
         def coverage_on(pix, x, y, th, s, sig, jacobian, order):
             return coverage_at(code, Pose(x, y, th), s, sig, pix[0], pix[1], order, None,
                                cfg.chunk, low=True, jacobian=jacobian)
 
-        pixels = (px, py)
-    else:  # the fit's kernel on a window placed once, at the start
-        def coverage_on(pix, x, y, th, s, sig, jacobian, order):
-            out = fit_coverage(code, pix, pose_start, s0, Pose(x, y, th), s, sig, order,
-                               jacobian, one)
-            if not jacobian:
-                return out.astype(dtype)
-            return out[0].astype(dtype), jnp.stack(out[1], axis=-1).astype(dtype)
+        return coverage_on, (px, py)
 
-        pixels = fit_pixels(code, pose_start, s0, px, py, cfg.reach)
+    def coverage_on(pix, x, y, th, s, sig, jacobian, order):  # windows placed at the start
+        out = fit_coverage(code, pix, pose_start, s0, Pose(x, y, th), s, sig, order,
+                           jacobian, one)
+        if not jacobian:
+            return out.astype(dtype)
+        return out[0].astype(dtype), jnp.stack(out[1], axis=-1).astype(dtype)
 
-    cov0 = coverage_on(pixels, x0, y0, th0, s0, sig0, False, cfg.quadrature)
-    cov0_crop = jnp.zeros(crop.shape, dtype).at[near].set(sign * cov0, mode="drop")
-    b0, c0 = _linear_levels(crop, mask, cov0_crop, camera, dtype)
-    inv_std, noiseless = _noise_weights(b0 + c0 * cov0_crop, mask, camera)
-    start = (x0, y0, th0, s0, b0, c0, sig0, radius)
-    in_code = (mask[at] * used > 0) & (jnp.abs(cov0) > 0.5)  # (for the saturation check)
-    at_all = at
-    n_used = jnp.sum((mask > 0) * far) + jnp.sum((mask[at] > 0) * used)
-    if cfg.n_fit:  # only the pixels that carry the information (module edges, a few flat)
-        keep, kept = select_pixels(cov0, used, at, cfg, dtype)
-        at, used, cov0 = at[keep], used[keep] * kept, cov0[keep]
-        pixels = jax.tree.map(lambda a: a[..., keep], pixels)
-        n_used = jnp.sum((mask > 0) * far) + jnp.sum((mask[at] > 0) * used)
-    img_near, w_near = crop[at], inv_std[at] * used
+    return coverage_on, fit_pixels(code, pose_start, s0, px, py, cfg.reach)
 
-    def coverage(*args):
-        return coverage_on(pixels, *args)
 
-    # the far pixels (model: the background) through three sums, centred on b0
+def _least_squares_problem(coverage, cov0, modelled, whole, start, sign, saturation,
+                           cfg: Config, dtype):
+    """``system``, ``evaluate`` and ``predict`` of :func:`gauss_newton` for one marker's cost.
+
+    ``modelled`` = (image (DN), 1/std weight (1/DN)) of the fitted pixels, whose model is the
+    code at ``coverage(x, y, θ, s, σ, jacobian, order)`` (``cov0``: at the start); ``whole`` =
+    (crop, 1/std, 0/1 weight of the far pixels) over the crop: the far pixels' model is the
+    background, so they enter through three sums, centred on the start's level. ``start``:
+    see :func:`unpack`; ``saturation``: the full-well level (DN) or None.
+    """
+    img_near, w_near = modelled
+    crop, inv_std, far = whole
+    b0, radius = start[4], start[7]
     w2_far = (inv_std * far) ** 2
     dev = crop - b0
     f0, f1, f2 = jnp.sum(w2_far), jnp.sum(w2_far * dev), jnp.sum(w2_far * dev * dev)
@@ -235,6 +224,58 @@ def fit_one(image, offset, pose0, s0, sign, code, mask, camera: Camera, cfg: Con
         d = d - slope * step[4]  # the far pixels' level after the step, relative to b0
         return jnp.sum(r_new * r_new) + f2 - 2 * d * f1 + d * d * f0
 
+    return system, evaluate, predict
+
+
+def _saturated_fraction(crop, in_code, at, cfg: Config, dtype):
+    """Fraction of the code's modelled dot pixels (``in_code`` at crop indices ``at``) on a
+    full-scale plateau (isolated clipped noise peaks do not count); 0 without a full scale."""
+    if cfg.full_scale is None:
+        return jnp.zeros((), dtype)
+    top = plateau((crop >= cfg.full_scale - 0.5).reshape(cfg.crop)).reshape(-1)
+    return jnp.sum(in_code & top[at]) / jnp.maximum(jnp.sum(in_code), 1)
+
+
+def fit_one(image, offset, pose0, s0, sign, code, mask, camera: Camera, cfg: Config, one=None):
+    """LM fit of one marker (layout ``code``: an :class:`HPCode`, or a :class:`GridCode` with a
+    traced grid) on its crop; returns parameters, steps, status code, χ²_red, moved, stds and
+    the fraction of modelled pixels at full scale.
+
+    The model is rendered only on the ``cfg.n_near`` crop pixels nearest the code at the start
+    pose (:func:`hpjax.estimate._refine_pixels.near_count`); the other pixels' model is the
+    background level (their sums enter the normal equations in closed form). ``one``:
+    :func:`trip_one` of a value shared by a vmapped batch (the image), or None (from the crop).
+    """
+    dtype = image.dtype
+    crop, mask, enough = _usable_crop(image, offset, mask, cfg)
+    one = trip_one(crop[0]) if one is None else one
+    half = cfg.n_modules * cfg.period / 4  # half side (physical units)
+    x0 = pose0[0] - offset[1].astype(dtype)
+    y0 = pose0[1] - offset[0].astype(dtype)
+    th0 = pose0[2]
+    sig0 = jnp.asarray(camera.psf_sigma, dtype)
+    radius = half / s0
+    saturation = None if camera.full_well is None else camera.full_well / camera.gain
+    near, at, used, px, py, far = near_pixels(x0, y0, th0, s0, cfg, dtype)
+    coverage_on, pixels = _coverage_model(code, Pose(x0, y0, th0), s0, px, py, cfg, dtype, one)
+
+    cov0 = coverage_on(pixels, x0, y0, th0, s0, sig0, False, cfg.quadrature)
+    cov0_crop = jnp.zeros(crop.shape, dtype).at[near].set(sign * cov0, mode="drop")
+    b0, c0 = _linear_levels(crop, mask, cov0_crop, camera, dtype)
+    inv_std, noiseless = _noise_weights(b0 + c0 * cov0_crop, mask, camera)
+    start = (x0, y0, th0, s0, b0, c0, sig0, radius)
+    in_code = (mask[at] * used > 0) & (jnp.abs(cov0) > 0.5)  # (for the saturation check)
+    at_all = at
+    n_used = jnp.sum((mask > 0) * far) + jnp.sum((mask[at] > 0) * used)
+    if cfg.n_fit:  # only the pixels that carry the information (module edges, a few flat)
+        keep, kept = select_pixels(cov0, used, at, cfg, dtype)
+        at, used, cov0 = at[keep], used[keep] * kept, cov0[keep]
+        pixels = jax.tree.map(lambda a: a[..., keep], pixels)
+        n_used = jnp.sum((mask > 0) * far) + jnp.sum((mask[at] > 0) * used)
+    system, evaluate, predict = _least_squares_problem(
+        functools.partial(coverage_on, pixels), cov0, (crop[at], inv_std[at] * used),
+        (crop, inv_std, far), start, sign, saturation, cfg, dtype)
+
     p, cost, fisher, n_steps, result = gauss_newton(system, evaluate, predict, cfg.n_par,
                                                     dtype, noiseless, cfg)
     dof = jnp.maximum(n_used - cfg.n_par, 1)
@@ -243,11 +284,7 @@ def fit_one(image, offset, pose0, s0, sign, code, mask, camera: Camera, cfg: Con
     x, y, th, s, b, c, sig = unpack(p, start, cfg)
     moved = jnp.max(jnp.linalg.norm(corners(x, y, th, s, half) - corners(x0, y0, th0, s0, half),
                                     axis=-1))
-    if cfg.full_scale is None:
-        sat_frac = jnp.zeros((), dtype)
-    else:  # pixels on a full-scale plateau (isolated clipped noise peaks do not count)
-        top = plateau((crop >= cfg.full_scale - 0.5).reshape(cfg.crop)).reshape(-1)
-        sat_frac = jnp.sum(in_code & top[at_all]) / jnp.maximum(jnp.sum(in_code), 1)
+    sat_frac = _saturated_fraction(crop, in_code, at_all, cfg, dtype)
     finite = jnp.all(jnp.isfinite(p)) & jnp.isfinite(chi2) & enough
     status = fit_status(result, finite, moved, jnp.all(p == 0), sd, chi2, noiseless,
                         sat_frac > SATURATED_FRACTION, cfg)
