@@ -15,6 +15,8 @@ within the PSF's reach (beyond, erf = ∓1 to within 1e-10). The derivatives are
 (custom JVPs). The pixel aperture (a 1 px box) is integrated by Gauss–Legendre quadrature of
 the smooth blurred field.
 
+The refinement's float32 fast path of these sums is :mod:`hpjax.render._fit_kernel`.
+
 In float64 the erf is evaluated as 1 − exp(−z²)·erfcx(|z|) with erfcx a Chebyshev series in
 t = (|z| − 2)/(|z| + 2) (:func:`erf_and_gauss`): branch-free, so it vectorises (≈ 5× faster
 than XLA's float64 erf on a CPU), within 1e-15 of the exact erf, and it shares exp(−z²) with the
@@ -121,13 +123,16 @@ def quadrature_order(psf_sigma: float, max_order: int, tol: float = QUADRATURE_T
     return int(max_order)
 
 
-def window_reach(code: HPCode, pixel_size, psf_sigma) -> float | None:
+def window_reach(code: HPCode, pixel_size, psf_sigma, margin_px: float = 0.0,
+                 tail_sigmas: float = TAIL_SIGMAS) -> float | None:
     """Reach R (modules) of the PSF around a pixel centre, or None for the whole grid.
 
     A quadrature node lies within 0.75 px of its pixel centre (√2·½ px at most), so every module
-    edge that one of its nodes sees before the erf saturates (``TAIL_SIGMAS``·σ) lies within
-    R = (``TAIL_SIGMAS``·σ + 0.75 px)/module of the centre, rounded up to a quarter module. None
-    when the pixel size or σ are traced (unknown at trace time) or when the window of
+    edge that one of its nodes sees before the erf saturates (``tail_sigmas``·σ, by default
+    ``TAIL_SIGMAS``) lies within R = (``tail_sigmas``·σ + 0.75 px + ``margin_px``)/module of the
+    centre, rounded up to a quarter module (``margin_px``: how far the code may move from the
+    pose the window is placed at; :func:`hpjax.render._fit_kernel.fit_pixels`). None when the
+    pixel size or σ are traced (unknown at trace time) or when the window of
     :func:`window_edges` edges would span the grid anyway: the whole grid is used then.
     """
     try:
@@ -137,7 +142,8 @@ def window_reach(code: HPCode, pixel_size, psf_sigma) -> float | None:
         return None
     # rounded up to a quarter module: the reach is a static (compile-time) value, so nearby
     # pixel sizes and σ (a refined pixel size per frame) share one compilation
-    reach = math.ceil(4 * (TAIL_SIGMAS * sigma + 0.75) / (code.module_size / s)) / 4
+    reach = math.ceil(4 * (float(tail_sigmas) * sigma + 0.75 + float(margin_px))
+                      / (code.module_size / s)) / 4
     return None if math.floor(2 * reach) + 1 >= code.n_modules + 1 else reach
 
 
