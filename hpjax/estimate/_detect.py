@@ -213,8 +213,9 @@ def detect(
         codes of one image share its pixel period, so the others are as well sampled);
         otherwise the full-resolution search runs.
     refine : the last step, maximum-likelihood refinement of the ok markers by
-        :func:`hpjax.refine` (pose at the Cramér–Rao bound; 0.5–0.7 s a marker of 33
-        modules at 4 px on a CPU): False (default) — none, the phase estimate; True — with a
+        :func:`hpjax.refine` (pose at the Cramér–Rao bound; ≈ 35 ms a marker of 33 modules
+        at 4 px on one CPU core, after a first call that compiles for ≈ 10 s): False
+        (default) — none, the phase estimate; True — with a
         camera whose noise is estimated from the image (:func:`hpjax.estimate_noise`); "auto" —
         the same, where that noise std exceeds 1e-3 of the codes' contrast (a noise-free image
         keeps its phase estimate, within 1e-6 px); a :class:`hpjax.Camera` — with that noise
