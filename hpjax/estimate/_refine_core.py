@@ -22,7 +22,7 @@ from .._pose import Pose, wrap_angle
 from ..layout import HPCode
 from ..render._camera import Camera
 from ..render._fit_kernel import fit_coverage, fit_pixels
-from ..render._forward import coverage_at, pixel_variance, signal_levels
+from ..render._forward import coverage_at, pixel_variance, saturation_level, signal_levels
 from ._refine_config import Config
 from ._refine_pixels import near_pixels, select_pixels
 from ._refine_result import RefineResult, RefineStatus, fit_status
@@ -170,12 +170,13 @@ def _least_squares_problem(coverage, cov0, modelled, whole, start, sign, saturat
     unit_b = jnp.zeros(cfg.n_par, dtype).at[4].set(1.0)
 
     def residuals(p, cov):
-        """Near residuals, and the far pixels' cost and −½ its derivative in the level."""
+        """Near residuals, the far pixels' cost and −½ its derivative in the level, and the
+        (clipped) level less the start's."""
         x, y, th, s, b, c, sig = unpack(p, start, cfg)
         model = signal_levels(cov, b, c, sign, saturation)
         bg = b if saturation is None else jnp.minimum(b, saturation)
         d = bg - b0
-        return w_near * (img_near - model), f2 - 2 * d * f1 + d * d * f0, f1 - d * f0
+        return w_near * (img_near - model), f2 - 2 * d * f1 + d * d * f0, f1 - d * f0, d
 
     def far_slope(p):
         """∂(far residual)/∂p₄ per unit weight: −c₀ where the background is not clipped."""
@@ -203,19 +204,18 @@ def _least_squares_problem(coverage, cov0, modelled, whole, start, sign, saturat
             cov, dcov = coverage(x, y, th, s, sig, True, cfg.quadrature)
         else:  # one node per pixel: a cheap Jacobian for the first steps; the model is exact
             cov, dcov = cov0, coverage(x, y, th, s, sig, True, 1)[1]
-        r, far_cost, far_grad = residuals(p, cov)
+        r, far_cost, far_grad, d = residuals(p, cov)
         jac = jacobian(p, cov, dcov)
         slope = far_slope(p)
         h = jac.T @ jac + (slope * slope * f0) * jnp.outer(unit_b, unit_b)
         g = jac.T @ r + (slope * far_grad) * unit_b
-        level = unpack(p, start, cfg)[4]
-        d = (level if saturation is None else jnp.minimum(level, saturation)) - b0
         return jnp.sum(r * r) + far_cost, g, h, (jac, slope, r, d)
 
     def evaluate(q, kept):
         jac, slope = kept[:2]
         x, y, th, s, _, _, sig = unpack(q, start, cfg)
-        r, far_cost, far_grad = residuals(q, coverage(x, y, th, s, sig, False, cfg.quadrature))
+        r, far_cost, far_grad, _ = residuals(q, coverage(x, y, th, s, sig, False,
+                                                           cfg.quadrature))
         return jnp.sum(r * r) + far_cost, jac.T @ r + (slope * far_grad) * unit_b
 
     def predict(step, kept):
@@ -255,7 +255,7 @@ def fit_one(image, offset, pose0, s0, sign, code, mask, camera: Camera, cfg: Con
     th0 = pose0[2]
     sig0 = jnp.asarray(camera.psf_sigma, dtype)
     radius = half / s0
-    saturation = None if camera.full_well is None else camera.full_well / camera.gain
+    saturation = saturation_level(camera)
     near, at, used, px, py, far = near_pixels(x0, y0, th0, s0, cfg, dtype)
     coverage_on, pixels = _coverage_model(code, Pose(x0, y0, th0), s0, px, py, cfg, dtype, one)
 
