@@ -339,6 +339,24 @@ def test_estimate_noise_gives_the_camera_for_refine():
         hpjax.estimate_noise(img, [TRUE])
 
 
+def test_estimate_noise_measures_the_gain_on_a_sample_of_a_large_frame():
+    """Shot + read noise on a frame with more pixel pairs than the substrate measure keeps:
+    the pairs are a row/column sample (at most MAX_PAIRS), the read noise and the gain within
+    10 % of the truth (two levels, 8 px modules with flat interiors)."""
+    from hpjax.estimate._noise import MAX_PAIRS
+
+    code = hpjax.HPCode(33, 16.0, 3)
+    cam = hpjax.Camera((512, 512), pixel_size=1.0, psf_sigma=1.0, background=200.0,
+                       contrast=2000.0, read_noise=5.0, gain=2.0)
+    truth = hpjax.Pose(256.4, 255.3, 0.2)
+    img = hpjax.render_image(code, truth, cam, key=jax.random.key(4))
+    ne = hpjax.estimate_noise(img, [_marker(truth, id=3, n_modules=33, period=16.0)])
+    assert MAX_PAIRS / 2 < ne.n_pairs[0] <= MAX_PAIRS and ne.n_pairs[1] > 1000
+    assert ne.read_noise == pytest.approx(5.0, rel=0.1)
+    assert ne.gain == pytest.approx(2.0, rel=0.1)
+    assert ne.levels == pytest.approx((200.0, 2200.0), rel=0.01)
+
+
 def test_selected_pixels_keep_the_information():
     """Modules of 8 px: the fit uses the pixels near the module edges and one in 16 of the rest
     (about half of the modelled pixels; a third for the 16 px modules of bench/refine.py), and

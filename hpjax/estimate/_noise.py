@@ -6,7 +6,9 @@ itself does not change: pixels away from every marker (the substrate) and, insid
 the pixels where the code's blurred coverage is flat at the dot colour or at the substrate
 colour (from the renderer's coverage at the marker's pose). For a flat area,
 var(a − b) = 2·var(pixel); the spread is the median absolute deviation (× 1.4826), robust to
-the few pairs that straddle an unmodelled edge. Two levels (substrate and dots) give the
+the few pairs that straddle an unmodelled edge. On large frames the substrate's pairs are a
+row and column sample (:data:`MAX_PAIRS`), and the code's coverage is rendered with one node
+per pixel in float32 (flatness needs no more). Two levels (substrate and dots) give the
 variance model var = read² + level/gain of :class:`hpjax.Camera` (shot noise), when the two
 variances differ significantly; otherwise the read noise alone.
 """
@@ -33,6 +35,15 @@ MIN_PAIRS = 50
 
 MIN_GAIN_PAIRS = 1000
 """Fewest pairs per level for a gain (the variance of each level is then known to ≈ 5 %)."""
+
+MAX_PAIRS = 2**18
+"""Most neighbour pairs the substrate level is measured on: on larger images every s-th row
+gives the horizontal pairs and every s-th column the vertical ones (s the smallest stride
+within this count; the variance is then known to ≈ 0.3 %)."""
+
+WINDOW_STEP = 64
+"""px: the coverage of a code is rendered on a window rounded up to a multiple of this, so that
+the codes of a stream of images share a few compilations."""
 
 FLAT = 0.02
 """A pixel inside a code is flat where its coverage differs by < 2 % of the contrast from its
@@ -79,15 +90,29 @@ class NoiseEstimate:
                 f"pairs={self.n_pairs[0]}/{self.n_pairs[1]})")
 
 
-def _pairs(img: np.ndarray, flat: np.ndarray, model: np.ndarray):
-    """Horizontal and vertical neighbour differences (less the ``model``'s difference) and
-    mean levels where both pixels are flat."""
-    h = flat[:, 1:] & flat[:, :-1]
-    v = flat[1:, :] & flat[:-1, :]
-    res = img - model
-    diff = np.concatenate([(res[:, 1:] - res[:, :-1])[h], (res[1:, :] - res[:-1, :])[v]])
-    level = np.concatenate([(img[:, 1:] + img[:, :-1])[h], (img[1:, :] + img[:-1, :])[v]]) / 2
+def _pairs(img: np.ndarray, flat: np.ndarray, model: np.ndarray, stride: int = 1):
+    """Horizontal (every ``stride``-th row) and vertical (every ``stride``-th column) neighbour
+    differences, less the ``model``'s difference, and mean levels where both pixels are flat."""
+    rows, cols = img[::stride], img[:, ::stride]
+    h = flat[::stride, 1:] & flat[::stride, :-1]
+    v = flat[1:, ::stride] & flat[:-1, ::stride]
+    res_h, res_v = rows - model[::stride], cols - model[:, ::stride]
+    diff = np.concatenate([(res_h[:, 1:] - res_h[:, :-1])[h], (res_v[1:] - res_v[:-1])[v]])
+    level = np.concatenate([(rows[:, 1:] + rows[:, :-1])[h], (cols[1:] + cols[:-1])[v]]) / 2
     return diff, level
+
+
+def _stride(shape) -> int:
+    """The row and column stride of :func:`_pairs` that keeps ≤ ``MAX_PAIRS`` pairs."""
+    return max(1, math.ceil(2 * shape[0] * shape[1] / MAX_PAIRS))
+
+
+def _box(mask: np.ndarray) -> tuple[slice, slice]:
+    """The bounding box (row, column slices) of a bool image's True pixels."""
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    if rows.size == 0:
+        return slice(0, 0), slice(0, 0)
+    return slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1)
 
 
 def _smooth(cov: np.ndarray) -> np.ndarray:
@@ -107,12 +132,16 @@ def _spread(diff: np.ndarray) -> float:
 
 
 def _coverage(mk: Marker, rows: slice, cols: slice, psf_sigma: float) -> np.ndarray:
-    """The marker's blurred dot coverage (0…1) on an image window."""
+    """The marker's blurred dot coverage (0…1) on an image window, at the pixel centres (one
+    quadrature node: enough to tell flat pixels) in float32."""
     shape = (rows.stop - rows.start, cols.stop - cols.start)
-    pose = Pose(float(np.asarray(mk.pose.x)) - cols.start,
-                float(np.asarray(mk.pose.y)) - rows.start, float(np.asarray(mk.pose.theta)))
-    cam = Camera(shape, pixel_size=float(mk.pixel_size), psf_sigma=psf_sigma)
-    return np.asarray(render_image(HPCode(mk.n_modules, mk.period, max(mk.id, 0)), pose, cam))
+    padded = tuple(WINDOW_STEP * math.ceil(n / WINDOW_STEP) for n in shape)
+    f32 = lambda v: np.float32(np.asarray(v))
+    pose = Pose(f32(mk.pose.x) - np.float32(cols.start), f32(mk.pose.y) - np.float32(rows.start),
+                f32(mk.pose.theta))
+    cam = Camera(padded, pixel_size=f32(mk.pixel_size), psf_sigma=f32(psf_sigma), quadrature=1)
+    cov = render_image(HPCode(mk.n_modules, mk.period, max(mk.id, 0)), pose, cam)
+    return np.asarray(cov, float)[:shape[0], :shape[1]]
 
 
 def _inside_any(shape, windows) -> np.ndarray:
@@ -160,7 +189,8 @@ def estimate_noise(image, markers: Sequence[Marker] = (), *,
         if inside.any():
             cov = _coverage(mk, rows, cols, psf_sigma)
             windows.append((rows, cols, inside, cov, mk.polarity))
-    d_sub, l_sub = _pairs(img, substrate & ~_inside_any(img.shape, windows), model)
+    stride = _stride(img.shape)
+    d_sub, l_sub = _pairs(img, substrate & ~_inside_any(img.shape, windows), model, stride)
     base = float(np.median(l_sub)) if l_sub.size else float(np.nanmedian(img))
     for rows, cols, inside, cov, polarity in windows:
         flat = inside & _smooth(cov) & usable[rows, cols]
@@ -171,8 +201,9 @@ def estimate_noise(image, markers: Sequence[Marker] = (), *,
             model[rows, cols] = np.where(inside, sign * contrast * cov, 0.0)
         substrate[rows, cols] &= ~inside | (flat & (cov <= 0.5))
         dots[rows, cols] |= high
-    d_sub, l_sub = _pairs(img, substrate, model)
-    d_dot, l_dot = _pairs(img, dots, model)
+    d_sub, l_sub = _pairs(img, substrate, model, stride)
+    box = _box(dots)  # the dots lie in the codes' windows: their pairs from there alone
+    d_dot, l_dot = _pairs(img[box], dots[box], model[box])
     v = (_spread(d_sub), _spread(d_dot))
     levels = (float(np.median(l_sub)) if l_sub.size else math.nan,
               float(np.median(l_dot)) if l_dot.size else math.nan)
