@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 from jaxtyping import install_import_hook
 
+import hpjax
 from hpjax import Camera, HPCode, Pose, detect, render_image
 
 with install_import_hook("hpjax.track", "beartype.beartype"):  # shape checks, as conftest does
@@ -119,6 +120,15 @@ def test_results_carry_ids_and_print_values(looped):
     x0 = float(np.asarray(r.pose.x)[0])
     assert text.startswith("TrackResult(id 5: x ") and f"{x0:.4f} px" in text
     assert "id 300" in text and text.count(", ok") == 2
+    # the last frame's markers, for hpjax.refine: its poses, pixel sizes and IDs
+    mks = tracker.markers()
+    assert [m.id for m in mks] == list(IDS) and all(m.ok for m in mks)
+    for k, m in enumerate(mks):
+        assert isinstance(m, hpjax.Marker) and m.n_modules == tracker.spec.n_modules
+        assert (m.pose.x, m.pose.y, m.pose.theta) == tuple(
+            float(np.asarray(v)[k]) for v in (r.pose.x, r.pose.y, r.pose.theta))
+        assert m.pixel_size == pytest.approx(float(np.asarray(r.pixel_size)[k]), rel=1e-12)
+        assert m.polarity == "bright" and m.period == tracker.period
     stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *results)
     assert repr(stacked) == (f"TrackResult({T} frames × 2 markers, ids=[5, 300], "
                              f"statuses {{'ok': {2 * T}}})")

@@ -42,6 +42,12 @@ def _check_frame(frame, shape) -> np.ndarray | jax.Array:
 class Tracker:
     """Jit-compiled frame-to-frame tracking of HP codes, for scripts.
 
+    Each frame's poses are phase estimates (:func:`hpjax.estimate_phase`), as ``detect``'s
+    without its last step: the step never refines, so it keeps its per-frame cost. Where the
+    Cramér–Rao bound is wanted, refine chosen frames (``hpjax.refine(frame, tracker.markers(),
+    camera)`` after :meth:`update`; ≈ 35 ms a marker of 33 modules at 4 px on one CPU core,
+    after a first call that compiles).
+
     Parameters
     ----------
     markers : markers from :func:`hpjax.detect` on a first frame (those with status "ok" and
@@ -183,6 +189,20 @@ class Tracker:
     def marker_ids(self) -> list[int]:
         """The ID of each slot (−1: empty)."""
         return [int(v) for v in np.asarray(self.state.marker_id)]
+
+    def markers(self) -> list[Marker]:
+        """The tracked markers of the last frame (slots not lost, in slot order) as
+        :class:`hpjax.Marker` objects (pose, pixel size, ID, polarity; status "ok"), e.g. for
+        :func:`hpjax.refine` of that frame."""
+        st = self.state
+        x, y, th = (np.asarray(v) for v in (st.pose.x, st.pose.y, st.pose.theta))
+        pixel_period, ids = np.asarray(st.pixel_period), np.asarray(st.marker_id)
+        sign, status = np.asarray(st.sign), np.asarray(st.status)
+        return [Marker(id=int(ids[i]), pose=Pose(float(x[i]), float(y[i]), float(th[i])),
+                       pixel_size=float(self.period / pixel_period[i]),
+                       n_modules=self.spec.n_modules,
+                       polarity="bright" if sign[i] > 0 else "dark", period=float(self.period))
+                for i in range(self.spec.n_markers) if status[i] == TRACK_OK]
 
     def _seed_state(self, markers: Sequence[Marker]) -> TrackState:
         spec = self.spec
