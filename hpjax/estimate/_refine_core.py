@@ -308,7 +308,10 @@ def fit_batch(image, offsets, poses0, s0, signs, grids, masks, camera, cfg):
         return fit_one(image, o, p, s, sg, GridCode(cfg.n_modules, cfg.period, g), m, camera,
                        cfg, one)
 
-    return jax.vmap(one_marker)(offsets, poses0, s0, signs, grids, masks)
+    args = (offsets, poses0, s0, signs, grids, masks)
+    if offsets.shape[0] == 1:  # one marker: no batching rules to trace through the fit's loops
+        return jax.tree.map(lambda a: a[None], one_marker(*(a[0] for a in args)))
+    return jax.vmap(one_marker)(*args)
 
 
 @eqx.filter_jit
@@ -323,7 +326,12 @@ def fit_images(images, poses0, s0, masks, camera, code, cfg):
     def one_image(img, p, s, m):
         return fit_one(img, zero, p, s, sign, code, m, camera, cfg, one)
 
-    out, steps, status, chi2, moved, std, sat = jax.vmap(one_image)(images, poses0, s0, masks)
+    args = (images, poses0, s0, masks)
+    if images.shape[0] == 1:  # one image: no batching rules to trace through the fit's loops
+        fitted = jax.tree.map(lambda a: a[None], one_image(*(a[0] for a in args)))
+    else:
+        fitted = jax.vmap(one_image)(*args)
+    out, steps, status, chi2, moved, std, sat = fitted
     return RefineResult(pose=Pose(out[:, 0], out[:, 1], wrap_angle(out[:, 2])),
                         pixel_size=out[:, 3], background=out[:, 4], contrast=out[:, 5],
                         psf_sigma=out[:, 6], status=status, steps=steps, chi2=chi2,
