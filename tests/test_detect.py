@@ -457,13 +457,15 @@ def test_repair_pixels_leaves_a_clean_image_alone():
 
 
 def test_impulses_are_those_of_the_neighbour_extrema():
-    """detect's impulse test (pixels beyond their 8 neighbours' range by a step) equals the
-    one from scipy's ring-footprint minimum and maximum filters (mode "nearest"), edges,
-    single rows and columns, and a pixel exactly one step below its neighbours included."""
+    """detect's impulse test (pixels beyond their 8 neighbours' range by a step, and off the
+    quadratic through them by a step) equals the one from scipy's ring-footprint minimum and
+    maximum filters and a correlation (mode "nearest"), edges, single rows and columns, and a
+    pixel exactly one step below its neighbours included."""
     from scipy import ndimage
 
     ring = np.ones((3, 3), bool)
     ring[1, 1] = False
+    quadratic = np.array([[-0.25, 0.5, -0.25], [0.5, 0.0, 0.5], [-0.25, 0.5, -0.25]])
     rng = np.random.default_rng(3)
     cases = [np.full((5, 5), 100.0)]
     cases[0][2, 2] = 90.0
@@ -475,4 +477,19 @@ def test_impulses_are_those_of_the_neighbour_extrema():
         for step in (2.0, 10.0, 300.0):
             want = ((img < ndimage.minimum_filter(img, footprint=ring, mode="nearest") - step)
                     | (img > ndimage.maximum_filter(img, footprint=ring, mode="nearest") + step))
+            want &= np.abs(img - ndimage.correlate(img, quadratic, mode="nearest")) > step
             np.testing.assert_array_equal(_detect._impulses(img, step), want)
+
+
+@pytest.mark.parametrize("period", [4.0, 5.0])
+def test_blurred_small_dots_are_no_impulses(period):
+    """Dots of 2 and 2.5 px (σ_PSF 1 px) stand above their 8 neighbours by ≈ 0.45 of the
+    image's 1–99 % range, more than the repair's step: none is taken for a hot pixel (each
+    repaired one moved the pose by ≈ 1e-3 px), while a dead pixel among them still is."""
+    img = _scene(HPCode(33, period, 5), Pose(128.3, 127.6, 0.7), shape=(256, 256))
+    assert _detect.repair_pixels(img) is img
+    bad = img.copy()
+    row, col = np.unravel_index(np.argmax(img), img.shape)  # on a dot's peak
+    bad[row, col] = 0.0
+    fixed = _detect.repair_pixels(bad)
+    assert abs(fixed[row, col] - img[row, col]) < 0.2 * np.ptp(img)

@@ -119,7 +119,15 @@ def _inside(image_shape, code: CoarseCode, margin_modules: float = 1.0) -> bool:
 
 def _impulses(img: np.ndarray, step: float) -> np.ndarray:
     """Pixels below the minimum or above the maximum of their 8 neighbours by more than
-    ``step`` (the frame extended by its edge pixels, as ``scipy.ndimage`` mode "nearest").
+    ``step`` and, by more than ``step`` too, off the value a quadratic surface through those
+    neighbours gives the pixel (the frame extended by its edge pixels, as ``scipy.ndimage``
+    mode "nearest").
+
+    The quadratic a + bx + cy + dx² + ey² + fxy fitted to the 8 neighbours predicts
+    a = m_x + m_y − m_d (the means of the two horizontal, the two vertical and the four
+    diagonal neighbours): exact for ramps and separable curvature, so a blurred dot's peak
+    (which stands above its neighbours by up to ≈ 0.45 of the 1–99 % intensity range at 2 px
+    modules) is no impulse, while a dead or hot pixel, on a flat area or an edge, is.
 
     The neighbours' mean m₈ lies between their minimum and maximum, so an impulse differs
     from m₈ by more than ``step`` and from the 3×3 mean m₉ = (v + 8·m₈)/9 by more than
@@ -135,19 +143,24 @@ def _impulses(img: np.ndarray, step: float) -> np.ndarray:
     del dev
     out = np.zeros(img.shape, bool)
     if len(r):
+        # neighbours (−1,−1) (−1,0) (−1,1) (0,−1) (0,1) (1,−1) (1,0) (1,1)
         nb = np.stack([img[np.clip(r + dr, 0, rows - 1), np.clip(c + dc, 0, cols - 1)]
                        for dr in (-1, 0, 1) for dc in (-1, 0, 1) if dr or dc], axis=1)
         v = img[r, c]
-        out[r, c] = (v < nb.min(axis=1) - step) | (v > nb.max(axis=1) + step)
+        beyond = (v < nb.min(axis=1) - step) | (v > nb.max(axis=1) + step)
+        quadratic = ((nb[:, 3] + nb[:, 4]) / 2 + (nb[:, 1] + nb[:, 6]) / 2
+                     - (nb[:, 0] + nb[:, 2] + nb[:, 5] + nb[:, 7]) / 4)
+        out[r, c] = beyond & (np.abs(v - quadratic) > step)
     return out
 
 
 def repair_pixels(img: np.ndarray, bad: np.ndarray | None = None) -> np.ndarray:
     """The image with its defective pixels replaced by the median of their good 8 neighbours
     (clusters filled from their edges inwards): the ``bad`` ones (e.g. non-finite) and the
-    impulses, pixels beyond the range of their 8 neighbours by more than a quarter of the
-    1–99 % intensity range and 8σ of the pixel noise (dead and hot pixels; a blurred image's
-    own extrema never stand out so). Returns ``img`` itself when none is found."""
+    impulses, pixels beyond the range of their 8 neighbours, and off the quadratic surface
+    through them, by more than a quarter of the 1–99 % intensity range and 8σ of the pixel
+    noise (dead and hot pixels; a blurred image's own extrema never stand out so:
+    :func:`_impulses`). Returns ``img`` itself when none is found."""
     if bad is not None and bad.any():  # the impulse test on finite values
         img = np.where(bad, np.median(img[~bad]) if (~bad).any() else 0.0, img)
     lo, hi = np.percentile(img[::4, ::4], [1, 99])
