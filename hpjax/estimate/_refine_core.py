@@ -297,6 +297,15 @@ def fit_one(image, offset, pose0, s0, sign, code, mask, camera: Camera, cfg: Con
             sat_frac)
 
 
+def _batched(fn, *args):
+    """``jax.vmap(fn)(*args)``; for a batch of one, ``fn`` of the one element with the batch
+    axis put back (the same result, without tracing the batching rules of the fit's loops:
+    ≈ 1.4 s less tracing a compilation)."""
+    if args[0].shape[0] == 1:
+        return jax.tree.map(lambda a: a[None], fn(*(a[0] for a in args)))
+    return jax.vmap(fn)(*args)
+
+
 @eqx.filter_jit
 def fit_batch(image, offsets, poses0, s0, signs, grids, masks, camera, cfg):
     """:func:`fit_one` of markers with the layouts ``grids`` on crops of one image (vmapped)."""
@@ -308,10 +317,7 @@ def fit_batch(image, offsets, poses0, s0, signs, grids, masks, camera, cfg):
         return fit_one(image, o, p, s, sg, GridCode(cfg.n_modules, cfg.period, g), m, camera,
                        cfg, one)
 
-    args = (offsets, poses0, s0, signs, grids, masks)
-    if offsets.shape[0] == 1:  # one marker: no batching rules to trace through the fit's loops
-        return jax.tree.map(lambda a: a[None], one_marker(*(a[0] for a in args)))
-    return jax.vmap(one_marker)(*args)
+    return _batched(one_marker, offsets, poses0, s0, signs, grids, masks)
 
 
 @eqx.filter_jit
@@ -326,12 +332,7 @@ def fit_images(images, poses0, s0, masks, camera, code, cfg):
     def one_image(img, p, s, m):
         return fit_one(img, zero, p, s, sign, code, m, camera, cfg, one)
 
-    args = (images, poses0, s0, masks)
-    if images.shape[0] == 1:  # one image: no batching rules to trace through the fit's loops
-        fitted = jax.tree.map(lambda a: a[None], one_image(*(a[0] for a in args)))
-    else:
-        fitted = jax.vmap(one_image)(*args)
-    out, steps, status, chi2, moved, std, sat = fitted
+    out, steps, status, chi2, moved, std, sat = _batched(one_image, images, poses0, s0, masks)
     return RefineResult(pose=Pose(out[:, 0], out[:, 1], wrap_angle(out[:, 2])),
                         pixel_size=out[:, 3], background=out[:, 4], contrast=out[:, 5],
                         psf_sigma=out[:, 6], status=status, steps=steps, chi2=chi2,
