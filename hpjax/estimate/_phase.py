@@ -33,6 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import ArrayLike, Float
 
+from .._batch import over_batch
 from .._pose import Pose, wrap_angle
 from ._phase_config import (
     BANDWIDTH,
@@ -174,12 +175,11 @@ def _estimate_batch_impl(snapshots, rough, pixel_period, sign, limits, n_modules
     def one(args):
         return _estimate_one(*args, limits, n_modules, config, crop, n_symmetric, window)
 
-    args = (snapshots, rough, pixel_period, sign)
-    if snapshots.shape[0] == 1:  # one snapshot: no loop or batching rules to trace
-        return jax.tree.map(lambda a: a[None], one(jax.tree.map(lambda a: a[0], args)))
     # vmapped chunks of 8, in sequence: a chunk's full-size arrays stay in cache (≈ 1.4× faster
-    # on a CPU than one vmap over 64 snapshots of 256²)
-    return jax.lax.map(one, args, batch_size=min(_CHUNK, snapshots.shape[0]))
+    # on a CPU than one vmap over 64 snapshots of 256²); one snapshot: no loop to trace
+    chunk = min(_CHUNK, snapshots.shape[0])
+    return over_batch(one, (snapshots, rough, pixel_period, sign),
+                      lambda f, a: jax.lax.map(f, a, batch_size=chunk))
 
 
 # The one jit entry: N and the config (less its status limits) static (hashable), the rest

@@ -18,6 +18,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
+from .._batch import over_batch
 from .._pose import Pose, wrap_angle
 from ..layout import HPCode
 from ..render._camera import Camera
@@ -297,13 +298,9 @@ def fit_one(image, offset, pose0, s0, sign, code, mask, camera: Camera, cfg: Con
             sat_frac)
 
 
-def _batched(fn, *args):
-    """``jax.vmap(fn)(*args)``; for a batch of one, ``fn`` of the one element with the batch
-    axis put back (the same result, without tracing the batching rules of the fit's loops:
-    ≈ 1.4 s less tracing a compilation)."""
-    if args[0].shape[0] == 1:
-        return jax.tree.map(lambda a: a[None], fn(*(a[0] for a in args)))
-    return jax.vmap(fn)(*args)
+def _vmapped(fn, *args):
+    """``jax.vmap(fn)(*args)``, a batch of one unbatched (:func:`hpjax._batch.over_batch`)."""
+    return over_batch(lambda a: fn(*a), args, lambda f, a: jax.vmap(f)(a))
 
 
 @eqx.filter_jit
@@ -317,7 +314,7 @@ def fit_batch(image, offsets, poses0, s0, signs, grids, masks, camera, cfg):
         return fit_one(image, o, p, s, sg, GridCode(cfg.n_modules, cfg.period, g), m, camera,
                        cfg, one)
 
-    return _batched(one_marker, offsets, poses0, s0, signs, grids, masks)
+    return _vmapped(one_marker, offsets, poses0, s0, signs, grids, masks)
 
 
 @eqx.filter_jit
@@ -332,7 +329,7 @@ def fit_images(images, poses0, s0, masks, camera, code, cfg):
     def one_image(img, p, s, m):
         return fit_one(img, zero, p, s, sign, code, m, camera, cfg, one)
 
-    out, steps, status, chi2, moved, std, sat = _batched(one_image, images, poses0, s0, masks)
+    out, steps, status, chi2, moved, std, sat = _vmapped(one_image, images, poses0, s0, masks)
     return RefineResult(pose=Pose(out[:, 0], out[:, 1], wrap_angle(out[:, 2])),
                         pixel_size=out[:, 3], background=out[:, 4], contrast=out[:, 5],
                         psf_sigma=out[:, 6], status=status, steps=steps, chi2=chi2,
