@@ -1,5 +1,5 @@
-"""The forward model's fast paths: erf, the closed-form Jacobian, the float32 sums, the
-quadrature order sized to the PSF."""
+"""The forward model's fast paths: erf, the closed-form Jacobian, the fit's float32 sums, the
+renderer's float64 sums, the quadrature order sized to the PSF."""
 
 import functools
 
@@ -10,7 +10,7 @@ import pytest
 from scipy import special
 
 import hpjax
-from hpjax.render._fit_kernel import fit_coverage, fit_pixels
+from hpjax.render._fit_kernel import fit_coverage, fit_pixels, window_coverage
 from hpjax.render._forward import (
     aperture_error,
     code_coverage,
@@ -100,3 +100,31 @@ def test_fit_kernel_is_the_general_path(code):
         assert float(jnp.abs(val - ref).max()) < 5e-7
         jac = jnp.stack(cols, axis=-1)
         assert float(jnp.abs(jac - ref_jac).max()) < 1e-6 * float(jnp.abs(ref_jac).max())
+
+
+@pytest.mark.parametrize("code", [hpjax.HPCode(17, 6.0, 1), hpjax.DotPatch(9, 5.0)])
+def test_render_kernel_is_the_general_kernel(code):
+    """The renderer's kernel (window_coverage: the fit kernel's sums in float64, windows placed
+    at the pose) gives the general kernel's coverage to float64 rounding, also for an ID's
+    traced grid, and its closed-form JVP bit for bit."""
+    yy, xx = np.mgrid[:48, :48]
+    px, py = jnp.asarray(xx.ravel(), float), jnp.asarray(yy.ravel(), float)
+    reach = window_reach(code, 1.01, 1.1)
+    grid = None if code.grid_factors() is not None else jnp.asarray(code.modules, float)
+
+    def general(p):
+        return code_coverage(code, hpjax.Pose(p[0], p[1], p[2]), p[3], p[4], px, py, 4, reach,
+                             modules=grid)
+
+    def render(p):
+        return window_coverage(code, hpjax.Pose(p[0], p[1], p[2]), p[3], p[4], px, py, 4, reach,
+                               grid)
+
+    p0 = jnp.array([24.3, 23.6, 0.4, 1.01, 1.1])
+    ref, val = jax.jit(general)(p0), jax.jit(render)(p0)
+    assert val.dtype == jnp.float64 and float(ref.max()) > 0.5
+    np.testing.assert_allclose(val, ref, rtol=0, atol=4e-15)
+    t = jnp.array([0.3, -0.2, 0.01, 1e-3, 0.05])
+    _, ref_t = jax.jit(lambda p: jax.jvp(general, (p,), (t,)))(p0)
+    _, tan = jax.jit(lambda p: jax.jvp(render, (p,), (t,)))(p0)
+    np.testing.assert_array_equal(tan, ref_t)

@@ -187,7 +187,8 @@ def test_code_windows_give_the_whole_image(monkeypatch):
     windowed = render_image(codes, poses, cam)
     grad = jax.grad(loss)(40.3)
     monkeypatch.setattr(rendering, "image_windows", lambda c, *args: (None,) * len(c))
-    np.testing.assert_array_equal(render_image(codes, poses, cam), windowed)
+    # the same sums (the unrolled kernel's vector and scalar loops may round them 1 ulp apart)
+    np.testing.assert_allclose(render_image(codes, poses, cam), windowed, rtol=4e-16, atol=0)
     # (a small difference of large sums over the pixels, accumulated in another order)
     np.testing.assert_allclose(jax.grad(loss)(40.3), grad, rtol=1e-8)
 

@@ -404,9 +404,35 @@ def _window_coverage(code, pose, pixel_size, psf_sigma, shape, window, order, re
     c0 = jnp.clip(jnp.floor(pose.x - wc / 2), 0, shape[1] - wc).astype(jnp.int32)
     py = jnp.broadcast_to((r0 + jnp.arange(wr))[:, None], window).reshape(-1).astype(dtype)
     px = jnp.broadcast_to((c0 + jnp.arange(wc))[None, :], window).reshape(-1).astype(dtype)
-    cov = coverage_at(code, pose, pixel_size, psf_sigma, px, py, order, reach,
-                      min(int(chunk), wr * wc), modules=modules)
+    cov = _in_chunks(functools.partial(_scene_kernel, code, pose, pixel_size, psf_sigma,
+                                       order=order, reach=reach, modules=modules),
+                     px, py, int(chunk))
     return cov.reshape(window), (r0, c0)
+
+
+def _scene_kernel(code, pose, pixel_size, psf_sigma, px, py, order, reach, modules):
+    """The renderer's coverage of one code at flat pixel centres: the unrolled kernel of
+    :func:`hpjax.render._fit_kernel.window_coverage` in the pixels' dtype where the window is
+    static, else :func:`code_coverage` on the whole grid."""
+    if reach is None:
+        return code_coverage(code, pose, pixel_size, psf_sigma, px, py, order, None,
+                             modules=modules)
+    from ._fit_kernel import window_coverage  # (that module builds on this one)
+
+    return window_coverage(code, pose, pixel_size, psf_sigma, px, py, order, reach, modules)
+
+
+def _in_chunks(fn, px, py, chunk: int):
+    """``fn(px, py)`` over flat pixel centres, ``chunk`` pixels at a time (``lax.map``)."""
+    n = px.shape[0]
+    ch = min(int(chunk), n)
+    n_chunks = -(-n // ch)
+    if n_chunks == 1:
+        return fn(px, py)
+    pad = n_chunks * ch - n
+    xy = (jnp.pad(px, (0, pad)).reshape(n_chunks, ch), jnp.pad(py, (0, pad)).reshape(n_chunks, ch))
+    out = jax.lax.map(lambda a: fn(a[0], a[1]), xy)
+    return jax.tree.map(lambda v: v.reshape(-1, *v.shape[2:])[:n], out)
 
 
 def scene_coverage(codes, poses, pixel_size, psf_sigma, shape, order, reaches, chunk: int,
@@ -433,8 +459,8 @@ def scene_coverage(codes, poses, pixel_size, psf_sigma, shape, order, reaches, c
             x, y = xy
             part = jnp.zeros(x.shape, dtype)
             for i in whole:
-                part = part + code_coverage(codes[i], poses[i], pixel_size, psf_sigma, x, y,
-                                            order, reaches[i], modules=grids[i])
+                part = part + _scene_kernel(codes[i], poses[i], pixel_size, psf_sigma, x, y,
+                                            order, reaches[i], grids[i])
             return part
 
         total = jax.lax.map(one_chunk, (px, py)).reshape(-1)[:n_pix].reshape(rows, cols)
@@ -467,16 +493,8 @@ def coverage_at(code: HPCode, pose, pixel_size, psf_sigma, px, py, order: int,
     with ``jacobian``, :func:`coverage_jacobian` (the coverage and its (P, 5) derivatives);
     ``modules`` as in :func:`code_coverage`."""
     fn = coverage_jacobian if jacobian else code_coverage
-    n = px.shape[0]
-    ch = min(int(chunk), n)
-    n_chunks = -(-n // ch)
-    if n_chunks == 1:
-        return fn(code, pose, pixel_size, psf_sigma, px, py, order, reach, low, modules)
-    pad = n_chunks * ch - n
-    xy = (jnp.pad(px, (0, pad)).reshape(n_chunks, ch), jnp.pad(py, (0, pad)).reshape(n_chunks, ch))
-    out = jax.lax.map(lambda a: fn(code, pose, pixel_size, psf_sigma, a[0], a[1], order, reach,
-                                   low, modules), xy)
-    return jax.tree.map(lambda v: v.reshape(-1, *v.shape[2:])[:n], out)
+    return _in_chunks(lambda x, y: fn(code, pose, pixel_size, psf_sigma, x, y, order, reach,
+                                      low, modules), px, py, chunk)
 
 
 def signal_levels(coverage, background, contrast, sign, saturation=None):
