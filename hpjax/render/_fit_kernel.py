@@ -7,7 +7,7 @@ window placed once at a pose (:func:`fit_pixels`: a fit's start pose) and the su
 vectorised loops over pixel arrays (:func:`fit_coverage`). The fit evaluates them in float32,
 tested equal to the general kernel (tests/test_forward.py) to float32 rounding: 5e-7 of a unit
 contrast; the renderer (:func:`window_coverage`) in float64, equal to it to float64 rounding
-and 6–10 times faster on a CPU.
+and 3–5 times faster on a CPU (``bench/render.py``).
 """
 
 from __future__ import annotations
@@ -112,7 +112,7 @@ def fit_coverage(code: HPCode, fp: FitPixels, pose0, pixel_size0, pose, pixel_si
     ``fp`` throughout (float32 for the fit).
 
     The same sums as :func:`_forward._grid_nodes` (a window of m edges per axis, ``order``²
-    Gauss–Legendre nodes per pixel, the erf in float32), written for a CPU: the window is the
+    Gauss–Legendre nodes per pixel), written for a CPU: the window is the
     one placed at the start (its margin covers the move), the node coordinates are the start's
     plus the change of the pose (small, so float32 keeps the pose's resolution), and the sums
     over the edges are unrolled into elementwise operations on pixel arrays, one pass over the
@@ -215,8 +215,6 @@ def fit_coverage(code: HPCode, fp: FitPixels, pose0, pixel_size0, pose, pixel_si
 
 
 
-
-
 def window_coverage(code: HPCode, pose, pixel_size, psf_sigma, px, py, order: int, reach: float,
                     modules=None):
     """:func:`_forward.code_coverage` (P,) at pixel centres ``px, py`` (flat, px) by this
@@ -224,7 +222,8 @@ def window_coverage(code: HPCode, pose, pixel_size, psf_sigma, px, py, order: in
     kernel where the window is static (``reach`` from :func:`_forward.window_reach`).
 
     Differentiable as :func:`_forward.code_coverage`, whose closed-form derivatives it uses (a
-    custom JVP): in the pose, pixel size, σ and the pixel centres, not in the module grid.
+    custom JVP): in the pose, pixel size, σ and the pixel centres, not in the module grid;
+    differentiated, the values are the general kernel's too (the same to rounding).
     """
     dtype = px.dtype
     geometry = tuple(jnp.asarray(v, dtype) for v in (pose.x, pose.y, pose.theta, pixel_size,
