@@ -6,7 +6,9 @@ jaxtyping shape annotations checked at run time (beartype) for every hpjax modul
 Compilation is most of the default run's time, so unless ``XLA_FLAGS`` is set the run uses
 XLA:CPU's classic loop emitters and LLVM optimisation level 1 (compiles ≈ 40 % shorter, the same
 arithmetic to rounding) and one thread per worker (the xdist workers already fill the cores):
-``FAST_TEST_FLAGS``. ``XLA_FLAGS= pytest`` runs with XLA's defaults.
+``FAST_TEST_FLAGS``. ``XLA_FLAGS= pytest`` runs with XLA's defaults. The compiled programs are
+kept between runs in ``.pytest_cache/jax-compilation`` (``TEST_CACHE``), so that a second run
+mostly skips compilation.
 """
 
 import functools
@@ -67,6 +69,28 @@ WORKER_GROUPS = {
 }
 """Test files that share an xdist worker (``--dist loadgroup``); every other file is a group of
 its own, so each file still runs in one worker and shares its compiled functions."""
+
+
+TEST_CACHE = Path(__file__).resolve().parents[1] / ".pytest_cache" / "jax-compilation"
+"""JAX's persistent compilation cache of the test runs: shared by the xdist workers and kept
+between runs in the checkout (git-ignored), for the programs that take ≥ 0.3 s to compile; a
+later run loads them instead of compiling (compilation is most of a first run's time), a
+fresh clone starts empty. ``HPJAX_TEST_CACHE=off`` runs without it."""
+
+TEST_CACHE_LIMIT = 512 * 2**20
+"""Bytes: a larger test cache (stale programs of older code) is emptied before a run."""
+
+
+def pytest_configure(config):
+    if os.environ.get("HPJAX_TEST_CACHE", "on").strip().lower() in ("", "0", "off", "no"):
+        return
+    if not hasattr(config, "workerinput") and TEST_CACHE.is_dir():  # before the workers start
+        if sum(f.stat().st_size for f in TEST_CACHE.iterdir()) > TEST_CACHE_LIMIT:
+            shutil.rmtree(TEST_CACHE, ignore_errors=True)
+    TEST_CACHE.mkdir(parents=True, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", str(TEST_CACHE))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.3)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
 def pytest_collection_modifyitems(config, items):
