@@ -53,9 +53,10 @@ def data_dir() -> Path:
 
 @pytest.fixture(autouse=True)
 def _no_persistent_cache_in_process(monkeypatch):
-    """The ``hpjax`` command run in-process (``cli.main``) leaves JAX's persistent cache off
-    in the test process (JAX sets it up once per process, and later tests would write every
-    compilation to it); the command's subprocesses use this run's folder."""
+    """The ``hpjax`` command run in-process (``cli.main``) leaves JAX's persistent cache as
+    the test run set it (``TEST_CACHE``, or off): JAX sets it up once per process, and the
+    command's own cache would collect every later test's compilations; the command's
+    subprocesses use this run's folder."""
     real = hpjax.enable_compilation_cache
     monkeypatch.setattr(hpjax, "enable_compilation_cache",
                         functools.wraps(real)(lambda path=None: None))
