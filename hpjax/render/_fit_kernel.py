@@ -48,12 +48,12 @@ class FitPixels(NamedTuple):
 
 
 def fit_pixels(code: HPCode, pose, pixel_size, px, py, reach: float, modules=None,
-               dtype=jnp.float32) -> FitPixels:
+               kernel_dtype=jnp.float32) -> FitPixels:
     """:class:`FitPixels` of one code at pixel centres ``px, py`` (flat, px) for a code at
     ``pose``/``pixel_size``; ``reach`` (static, modules) from :func:`_forward.window_reach`
     with the largest move of the fit as its margin; ``modules`` as in
-    :func:`_forward.code_coverage` (any grid, separable or not); ``dtype``: the kernel's."""
-    kd = dtype
+    :func:`_forward.code_coverage` (any grid, separable or not); ``kernel_dtype``: the kernel's."""
+    kd = kernel_dtype
     dtype = px.dtype
     n = code.n_modules
     scale = pixel_size / code.module_size
@@ -234,7 +234,7 @@ def window_coverage(code: HPCode, pose, pixel_size, psf_sigma, px, py, order: in
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2))
 def _window_coverage(code, order, reach, x, y, theta, pixel_size, psf_sigma, px, py, modules):
     pose = Pose(x, y, theta)
-    fp = fit_pixels(code, pose, pixel_size, px, py, reach, modules, dtype=px.dtype)
+    fp = fit_pixels(code, pose, pixel_size, px, py, reach, modules, kernel_dtype=px.dtype)
     # one node per loop iteration: as fast here as several, and a shorter compilation
     return fit_coverage(code, fp, pose, pixel_size, pose, pixel_size, psf_sigma, order,
                         unroll=1)
